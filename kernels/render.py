@@ -6,9 +6,10 @@
 #   2. radix sort of the keys (wp.utils.radix_sort_pairs): per tile, particles in order of nearest possible depth
 #   3. tile_ranges         where each tile's run of keys starts and ends
 #   4. shadow_splat, shadow_blur  the particles' shadow on the floor: projected area along the light, blurred
-#   5. render_pixels       per pixel: a ray against its tile's spheres in depth order, a small sorted buffer of hits
-#                          so that overlapping spheres composite in the order the ray meets them, then the container
-#                          edges, the floor (checker, soft shadow) and the sky
+#   5. render_pixels       per pixel: the nearest solid collider (box or sphere), else the floor (checker, soft
+#                          shadow) or the sky, as the opaque background; a ray against its tile's spheres in depth
+#                          order, a small sorted buffer of hits so that overlapping spheres composite in the order
+#                          the ray meets them, and the container edges
 #
 # Depth is view depth z (distance along the camera's forward axis) [m]. A sphere of centre depth z_c and radius r
 # has every point at z >= z_c - r, so a hit buffered at depth z_h is final once the next sphere in the tile's
@@ -22,6 +23,8 @@ SHADING_DIFFUSE = wp.constant(1)
 SHADING_PHONG = wp.constant(2)
 COLOR_MATERIAL = wp.constant(0)
 COLOR_VELOCITY = wp.constant(1)
+SOLID_BOX = wp.constant(0)
+SOLID_SPHERE = wp.constant(1)
 HIT_EDGE = wp.constant(-1)  # index of a container edge in the hit buffer
 BUFFER_SIZE = wp.constant(4)  # hits held per pixel while their order is not yet final
 MIN_TRANSMITTANCE = wp.constant(1.0 / 512.0)  # a pixel this opaque is finished
@@ -46,7 +49,7 @@ class RenderLook:
     """Everything about the look of a frame that is not a particle or the camera."""
 
     shading: int  # SHADING_FLAT, SHADING_DIFFUSE or SHADING_PHONG
-    color_mode: int  # COLOR_MATERIAL or COLOR_VELOCITY
+    color_mode: int  # COLOR_MATERIAL (each particle's colour, or its own velocity scheme) or COLOR_VELOCITY (all)
     light: wp.vec3  # unit vector towards a directional light
     ambient: float  # [0, 1]
     specular: float  # Blinn-Phong specular weight [0, 1]
@@ -66,6 +69,8 @@ class RenderLook:
     edge_color: wp.vec3
     edge_half_px: float  # half the container edge's width [px]
     edge_count: int
+    solid_count: int  # solid colliders (boxes and spheres)
+    solid_color: wp.vec3
     shadow: int  # 1: darken the floor by the particles' shadow
     shadow_origin: wp.vec2  # (x, z) of the shadow grid's first cell centre [m]
     shadow_cell: float  # [m]
@@ -112,6 +117,7 @@ def project_particles(
     color: wp.array(dtype=wp.vec3),
     opacity: wp.array(dtype=float),
     velocity: wp.array(dtype=wp.vec3),
+    speed_max: wp.array(dtype=float),
     cam: RenderCamera,
     look: RenderLook,
     capacity: int,
@@ -124,6 +130,9 @@ def project_particles(
 ):
     """Colour, opacity and nearest depth of each particle, and a sort key (tile << 32 | depth) per tile it covers.
 
+    Colour: the particle's own, or the velocity scheme where speed_max[i] > 0 (at that speed [m/s]) or where
+    look.color_mode is COLOR_VELOCITY (at look.speed_max); the scheme's opacity multiplies the particle's.
+
     Slots in keys/values are reserved with an atomic counter; a frame that needs more than `capacity` pairs writes
     none of the overflowing particle's and leaves the total in pair_count, for the host to grow the buffers.
     """
@@ -132,8 +141,11 @@ def project_particles(
     r = radius[i]
     rgb = color[i]
     a = opacity[i]
+    smax = speed_max[i]
     if look.color_mode == COLOR_VELOCITY:
-        s = wp.clamp(wp.length(velocity[i]) / look.speed_max, 0.0, 1.0)
+        smax = look.speed_max
+    if smax > 0.0:
+        s = wp.clamp(wp.length(velocity[i]) / smax, 0.0, 1.0)
         rgb = speed_color(s)
         a = a * (1.0 - (1.0 - look.alpha_min) * s)
     particle_rgba[i] = wp.vec4(rgb[0], rgb[1], rgb[2], a)
@@ -281,7 +293,7 @@ def srgb(c: float):
 
 
 @wp.func
-def shade_sphere(base: wp.vec3, n: wp.vec3, view: wp.vec3, look: RenderLook):
+def shade_surface(base: wp.vec3, n: wp.vec3, view: wp.vec3, look: RenderLook):
     """flat: the colour; diffuse: ambient + Lambert; phong: Blinn-Phong, Lambert plus (n . h)^shininess in white."""
     if look.shading == SHADING_FLAT:
         return base
@@ -321,7 +333,7 @@ def hit_layer(
     p = cam.eye + d * (z / cos_f)
     n = wp.normalize(p - x[idx])
     rgba = particle_rgba[idx]
-    rgb = shade_sphere(wp.vec3(rgba[0], rgba[1], rgba[2]), n, -d, look)
+    rgb = shade_surface(wp.vec3(rgba[0], rgba[1], rgba[2]), n, -d, look)
     return composite(acc, rgb, rgba[3])
 
 
@@ -351,6 +363,56 @@ def nearest_edge(edge_a: wp.array(dtype=wp.vec3), edge_b: wp.array(dtype=wp.vec3
                 best_z = z
                 best_a = cover
     return wp.vec2(best_z, best_a)
+
+
+@wp.func
+def nearest_solid(
+    d: wp.vec3,
+    cam: RenderCamera,
+    look: RenderLook,
+    solid_kind: wp.array(dtype=int),
+    solid_a: wp.array(dtype=wp.vec3),
+    solid_b: wp.array(dtype=wp.vec3),
+):
+    """The nearest solid collider on the ray from the eye along d: (distance along the ray [m], outward normal);
+    distance 1e30 if none. A box (SOLID_BOX, corners a and b) is cut by the slab method: the ray is inside the
+    box between the largest entry and the smallest exit of the three axis slabs. A sphere (SOLID_SPHERE, centre a,
+    radius b[0]) as the particles are. Solids that hold the eye are not drawn."""
+    best = float(1.0e30)
+    normal = wp.vec3(0.0)
+    for k in range(look.solid_count):
+        a = solid_a[k]
+        b = solid_b[k]
+        if solid_kind[k] == SOLID_SPHERE:
+            rel = a - cam.eye
+            tb = wp.dot(rel, d)
+            perp = rel - d * tb
+            disc = b[0] * b[0] - wp.dot(perp, perp)
+            if disc >= 0.0 and wp.dot(rel, rel) > b[0] * b[0]:
+                t = tb - wp.sqrt(disc)
+                if t > 0.0 and t < best:
+                    best = t
+                    normal = wp.normalize(cam.eye + d * t - a)
+        else:
+            t_in = float(-1.0e30)
+            t_out = float(1.0e30)
+            axis = int(0)
+            for c in range(3):
+                dc = d[c]
+                if wp.abs(dc) < 1.0e-12:
+                    dc = 1.0e-12
+                t0 = (a[c] - cam.eye[c]) / dc
+                t1 = (b[c] - cam.eye[c]) / dc
+                lo = wp.min(t0, t1)
+                if lo > t_in:
+                    t_in = lo
+                    axis = c
+                t_out = wp.min(t_out, wp.max(t0, t1))
+            if t_in <= t_out and t_in > 0.0 and t_in < best:
+                best = t_in
+                normal = wp.vec3(0.0)
+                normal[axis] = wp.where(d[axis] > 0.0, -1.0, 1.0)
+    return best, normal
 
 
 @wp.func
@@ -400,6 +462,9 @@ def render_pixels(
     particle_zmin: wp.array(dtype=float),
     edge_a: wp.array(dtype=wp.vec3),
     edge_b: wp.array(dtype=wp.vec3),
+    solid_kind: wp.array(dtype=int),
+    solid_a: wp.array(dtype=wp.vec3),
+    solid_b: wp.array(dtype=wp.vec3),
     shadow: wp.array2d(dtype=float),
     # outputs
     image: wp.array3d(dtype=wp.uint8),
@@ -408,8 +473,8 @@ def render_pixels(
 ):
     """One pixel: ray cast against its tile's spheres in depth order, composite, write sRGB, depth and first id.
 
-    depth: view depth [m] of the nearest particle hit, or of the floor; 1e30 for the sky. first_id: the index of the
-    nearest particle hit, -1 if none.
+    depth: view depth [m] of the nearest particle hit, or of the collider or floor behind; 1e30 for the sky.
+    first_id: the index of the nearest particle hit, -1 if none.
     """
     py, px = wp.tid()
     sx = (float(px) + 0.5 - 0.5 * float(cam.width)) / cam.focal_px
@@ -417,7 +482,11 @@ def render_pixels(
     d = wp.normalize(cam.forward + cam.right * sx + cam.up * sy)
     cos_f = wp.dot(d, cam.forward)
     bg = background(d, cam, look, shadow)
-    z_cap = bg[3]  # the floor is opaque: nothing behind it is seen
+    t_solid, n_solid = nearest_solid(d, cam, look, solid_kind, solid_a, solid_b)
+    if t_solid < 1.0e29 and t_solid * cos_f < bg[3]:  # a collider in front of the floor or sky
+        c = shade_surface(look.solid_color, n_solid, -d, look)
+        bg = wp.vec4(c[0], c[1], c[2], t_solid * cos_f)
+    z_cap = bg[3]  # the floor and the colliders are opaque: nothing behind them is seen
 
     buf_z = wp.vec4(0.0)
     buf_i = wp.vec4i(0)

@@ -93,8 +93,12 @@ def _add_look_arguments(p):
                    "else 40)")
     g.add_argument("--shading", choices=("flat", "diffuse", "phong"), default="phong",
                    help="flat colour, diffuse (Lambert), or phong (Blinn-Phong diffuse + specular; default)")
-    g.add_argument("--color", choices=("material", "velocity"), default="material",
-                   help="colour by material (default) or by speed, faster particles lighter and more transparent")
+    g.add_argument("--color", action="append", default=None, metavar="SCHEME|MATERIAL=SCHEME",
+                   help="material (default: each material's own colour, colour scheme and opacity) or velocity (all "
+                        "by speed, faster particles lighter and more transparent); MATERIAL=material|velocity sets "
+                        "one material's scheme (repeatable)")
+    g.add_argument("--opacity", action="append", default=None, metavar="MATERIAL=A",
+                   help="draw MATERIAL's particles with opacity A in [0, 1], e.g. milk_tea=0.3 (repeatable)")
     g.add_argument("--speed-max", type=float, default=None, metavar="M/S",
                    help="speed at the fast end of --color velocity (default: sqrt(2 g H) of the container height H)")
     g.add_argument("--no-shadow", action="store_true", help="no soft shadow on the floor")
@@ -228,8 +232,27 @@ def _look(args):
         why = VideoWriter.check(args.video, width, height)
         if why:
             raise BadInput(f"--video {args.video}: {why}")
-    return RenderSettings(width=width, height=height, shading=args.shading, color=args.color, speed_max=args.speed_max,
-                          shadow=not args.no_shadow, floor=not args.no_floor, container=not args.no_container)
+    color, schemes, opacity = "material", {}, {}
+    for value in args.color or ():
+        name, sep, scheme = value.rpartition("=")
+        if scheme not in ("material", "velocity") or (sep and not name):
+            raise BadInput(f"--color {value}: expected material, velocity or MATERIAL=material|velocity")
+        if sep:
+            schemes[name] = scheme
+        else:
+            color = scheme
+    for value in args.opacity or ():
+        name, sep, a = value.partition("=")
+        try:
+            alpha = float(a)
+        except ValueError:
+            alpha = None
+        if not (sep and name) or alpha is None or not 0.0 <= alpha <= 1.0:
+            raise BadInput(f"--opacity {value}: expected MATERIAL=A with A in [0, 1], e.g. milk_tea=0.3")
+        opacity[name] = alpha
+    return RenderSettings(width=width, height=height, shading=args.shading, color=color, speed_max=args.speed_max,
+                          shadow=not args.no_shadow, floor=not args.no_floor, container=not args.no_container,
+                          material_schemes=tuple(schemes.items()), material_opacity=tuple(opacity.items()))
 
 
 def check_frames_dir(path: Path, force: bool, flag: str = "--out", video: str | None = None):
@@ -251,7 +274,7 @@ def _with_fov(camera, fov):
 
 
 def _cmd_render(args) -> int:
-    from .preview import render_stage, select_frames
+    from .preview import render_stage, select_frames, unknown_materials
     from .render import Camera
     from .render_io import StageError, StageReader
     from .simulator import resolve_device
@@ -270,6 +293,9 @@ def _cmd_render(args) -> int:
         raise BadInput(f"--frames: {e}") from None
     if not times:
         raise BadInput(f"--frames {args.frames}: selects none of the stage's {len(reader.times())} frames")
+    why = unknown_materials(settings, reader.material_names())
+    if why:
+        raise BadInput(f"{stage}: {why}")
     check_frames_dir(out, args.force, video=args.video)
     if camera is None:
         lower, upper = reader.box()
@@ -320,6 +346,16 @@ class _StopOnSignals:
         return 128 + self.signum
 
 
+def _check_preview_materials(settings, scene):
+    """The per-material look flags of a preview name materials of the scene."""
+    if settings is not None:
+        from .preview import unknown_materials
+
+        why = unknown_materials(settings, sorted({b.material for b in scene.fluids + scene.rigids}))
+        if why:
+            raise BadInput(f"{scene.source}: {why}")
+
+
 def _cmd_run(args) -> int:
     from . import checkpoint
     from .scene import load_scene
@@ -348,6 +384,7 @@ def _cmd_run(args) -> int:
             if not ckpt.is_file():
                 raise BadInput(f"--resume {out}: no checkpoint at {ckpt} (run with --checkpoint-every N)")
             scene, data = checkpoint.load(ckpt)
+            _check_preview_materials(settings, scene)
             end = int(data["end_frame"]) if args.frames is None else args.frames
             if end < int(data["frame"]):
                 raise BadInput(f"--frames {end}: the checkpoint is at frame {int(data['frame'])} already")
@@ -357,6 +394,7 @@ def _cmd_run(args) -> int:
             if args.scene is None:
                 raise BadInput("run: give a SCENE, or --resume STAGE (see 'pbf-warp run --help')")
             scene = load_scene(args.scene, overrides=_parse_overrides(args.overrides))
+            _check_preview_materials(settings, scene)
             out = Path(args.out) if args.out else Path("out") / f"{scene.name}.usd"
             if out.suffix not in (".usd", ".usda", ".usdc"):
                 raise BadInput(f"--out {out}: expected a .usd, .usda or .usdc file")

@@ -38,8 +38,10 @@ class Material:
     scorr_k, scorr_n, scorr_dq: the artificial pressure s_corr of Eq. (13) for this material: strength k [-],
         exponent n [-], dq as a fraction of h [-]; None takes simulation.scorr_k / scorr_n / scorr_dq.
     color: display colour, linear RGB in [0, 1].
-    color_scheme: "material" (the colour, opaque) or "velocity" (the seed's scheme: slow deep blue to fast
-        near-white, faster particles more transparent, down to an opacity of 0.25 at speed_max).
+    color_scheme: "material" (the colour) or "velocity" (the seed's scheme: slow deep blue to fast near-white,
+        faster particles more transparent, down to 0.25 times the opacity at speed_max).
+    opacity: display opacity in [0, 1] [-] (1: opaque); a render composites a translucent material over what is
+        behind it, e.g. pearls inside a milk tea. Display only: the simulation does not use it.
     speed_max: the speed [m/s] at the fast end of the velocity scheme; None: sqrt(2 g H), H the domain's height.
     """
 
@@ -55,6 +57,7 @@ class Material:
     color: tuple[float, float, float] = field(default=(0.2, 0.45, 0.9))
     color_scheme: str = COLOR_MATERIAL
     speed_max: float | None = None
+    opacity: float = 1.0
 
     @property
     def is_rigid(self) -> bool:

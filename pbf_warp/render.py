@@ -1,9 +1,9 @@
 """A headless particle renderer: spheres ray cast in Warp kernels (kernels/render.py), on the CPU backend or CUDA.
 
-``Renderer.render(particles, camera, box)`` draws one frame: every particle a sphere (exact silhouette and depth,
-nearer ones hiding farther ones), shaded flat, diffuse or Blinn-Phong, coloured by its material or by its speed
-(faster more transparent), composited front to back; the container's edges, a checker floor and the particles'
-soft shadow on it. The launches allocate nothing and never wait for the device; the image is read back at the end.
+``Renderer.render(particles, camera, lower, upper, solids=...)`` draws one frame: every particle a sphere (exact
+silhouette and depth, nearer ones hiding farther ones), shaded flat, diffuse or Blinn-Phong, coloured by its
+material or by its speed (faster more transparent), composited front to back; solid colliders (boxes and spheres,
+opaque, shaded like the particles), the container's edges, a checker floor and the particles' soft shadow on it. The launches allocate nothing and never wait for the device; the image is read back at the end.
 
 Screen-space binning: each sphere's exact bounding box is cut into 8 x 8 pixel tiles and one radix sort puts each
 tile's spheres in depth order, so a pixel tests only the spheres that can cover it, nearest first, and stops as soon
@@ -24,6 +24,8 @@ from .kernels import render as rk
 SHADINGS = {"flat": rk.SHADING_FLAT, "diffuse": rk.SHADING_DIFFUSE, "phong": rk.SHADING_PHONG}
 COLOR_MODES = {"material": rk.COLOR_MATERIAL, "velocity": rk.COLOR_VELOCITY}
 DEFAULT_COLOR = (0.2, 0.45, 0.9)  # water blue (linear RGB), for stages without displayColor
+SOLID_COLOR = (0.45, 0.42, 0.4)  # colliders (linear RGB): the exporter's collider grey
+SOLID_SHAPES = {"box": rk.SOLID_BOX, "sphere": rk.SOLID_SPHERE}
 _SENTINEL = np.uint64(0xFFFFFFFFFFFFFFFF)  # sort key of an unused pair slot: after every tile
 
 
@@ -70,6 +72,10 @@ class RenderSettings:
     speed_max [m/s]: the speed at the fast end of the velocity scheme (None: sqrt(2 g H) of the box height H).
     alpha_min: opacity of the fastest particles in that scheme. shadow_softness: the penumbra's standard
     deviation [m] (None: 2 % of the box's largest side).
+
+    Per material, by name (see pbf_warp.preview.material_look): material_schemes, pairs (material, "material" or
+    "velocity"), colour that material's particles by its colour or by the velocity scheme whatever its own scheme;
+    material_opacity, pairs (material, opacity in [0, 1]), draw them with that opacity.
     """
 
     width: int = 1280
@@ -89,6 +95,8 @@ class RenderSettings:
     shadow_softness: float | None = None
     shadow_strength: float = 0.65
     tile_size: int = 8
+    material_schemes: tuple[tuple[str, str], ...] = ()
+    material_opacity: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self):
         if self.width < 1 or self.height < 1:
@@ -103,19 +111,68 @@ class RenderSettings:
             raise ValueError(f"alpha_min {self.alpha_min}: must be in [0, 1]")
         if self.light[1] <= 0:
             raise ValueError(f"light {self.light}: must point upwards (positive y)")
+        for name, scheme in self.material_schemes:
+            if scheme not in COLOR_MODES:
+                raise ValueError(f"color {name}={scheme}: expected one of {', '.join(COLOR_MODES)}")
+        for name, alpha in self.material_opacity:
+            if not 0.0 <= alpha <= 1.0:
+                raise ValueError(f"opacity {name}={alpha}: must be in [0, 1]")
 
 
 @dataclass
 class Particles:
     """One frame of particles: positions [m] (N, 3); radii [m] (N,) or one number; colors, linear RGB, (N, 3) or
-    (3,) or None for the default; opacities (N,) or one number or None (opaque); velocities [m/s] (N, 3) or None.
-    positions and velocities may be Warp arrays already on the renderer's device (no copy is made)."""
+    (3,) or None for the default; opacities (N,) or one number or None (opaque); velocities [m/s] (N, 3) or None;
+    speed_max [m/s] (N,) or one number or None: where positive, that particle is coloured by the velocity scheme
+    at this speed whatever RenderSettings.color says (a material whose colour scheme is velocity), and its opacity
+    is multiplied by the scheme's. Any of these may be Warp arrays already on the renderer's device (no copy).
+
+    material_ids (N,) and material_names: which material each particle is (an index into the names), where known
+    (a stage's materialId primvar); the renderer does not use them, the per-material look flags do."""
 
     positions: object
     radii: object
     colors: object = None
     opacities: object = None
     velocities: object = None
+    speed_max: object = None
+    material_ids: object = None
+    material_names: tuple = ()
+
+
+@dataclass(frozen=True)
+class Solid:
+    """An opaque solid drawn with the particles, e.g. a collider: a box (lower, upper [m], axis-aligned) or a
+    sphere (center [m], radius [m])."""
+
+    shape: str
+    lower: tuple | None = None
+    upper: tuple | None = None
+    center: tuple | None = None
+    radius: float | None = None
+
+    def __post_init__(self):
+        if self.shape not in SOLID_SHAPES:
+            raise ValueError(f"solid shape {self.shape!r}: expected one of {', '.join(SOLID_SHAPES)}")
+
+    @staticmethod
+    def of(spec) -> "Solid":
+        """A Solid from anything with the same fields, e.g. a scene's ColliderSpec."""
+        if spec.shape == "sphere":
+            return Solid("sphere", center=tuple(map(float, spec.center)), radius=float(spec.radius))
+        return Solid("box", lower=tuple(map(float, spec.lower)), upper=tuple(map(float, spec.upper)))
+
+    def corners(self):
+        """The two arrays the kernel takes: (lower, upper) for a box, (center, (radius, 0, 0)) for a sphere."""
+        if self.shape == "sphere":
+            return tuple(self.center), (float(self.radius), 0.0, 0.0)
+        return tuple(self.lower), tuple(self.upper)
+
+
+def default_speed_max(settings: "RenderSettings", lower, upper, gravity: float = 9.81) -> float:
+    """The speed [m/s] at the fast end of the velocity scheme: settings.speed_max, else sqrt(2 g H) of the box's
+    height H [m] (the speed of a fall through it) under gravity g [m/s^2]."""
+    return settings.speed_max or math.sqrt(2.0 * gravity * max(float(upper[1] - lower[1]), 1e-9))
 
 
 def _box_edges(lower, upper):
@@ -158,6 +215,9 @@ class Renderer:
         self.pair_count = wp.zeros(1, dtype=int, device=d)
         self.edge_a = wp.zeros(1, dtype=wp.vec3, device=d)
         self.edge_b = wp.zeros(1, dtype=wp.vec3, device=d)
+        self.solid_kind = wp.zeros(1, dtype=int, device=d)
+        self.solid_a = wp.zeros(1, dtype=wp.vec3, device=d)
+        self.solid_b = wp.zeros(1, dtype=wp.vec3, device=d)
         self.shadow = wp.zeros((1, 1), dtype=float, device=d)
         self.shadow_tmp = wp.zeros((1, 1), dtype=float, device=d)
         self.particle_count = -1
@@ -199,10 +259,11 @@ class Renderer:
             buf.assign(arr if width == 3 else arr[:, 0])
         return buf
 
-    # -- per view (camera and box): constants and the container's projected edges
-    def _view(self, camera: Camera, lower, upper, extra_boxes):
+    # -- per view (camera, box and solids): constants, the solids, the projected edges of the container and boxes
+    def _view(self, camera: Camera, lower, upper, solids):
         s = self.settings
-        key = (camera, tuple(lower), tuple(upper), tuple(map(tuple, extra_boxes)))
+        solids = tuple(solids)
+        key = (camera, tuple(map(float, lower)), tuple(map(float, upper)), solids)
         if key == self._view_key:
             return
         self._view_key = key
@@ -226,7 +287,7 @@ class Renderer:
         look.shading, look.color_mode = SHADINGS[s.shading], COLOR_MODES[s.color]
         look.light = wp.vec3(*light)
         look.ambient, look.specular, look.shininess = s.ambient, s.specular, s.shininess
-        look.speed_max = s.speed_max or math.sqrt(2.0 * 9.81 * float(upper[1] - lower[1]))
+        look.speed_max = default_speed_max(s, lower, upper)
         look.alpha_min = s.alpha_min
         look.tile_size, look.tiles_x, look.tiles_y = s.tile_size, self.tiles_x, self.tiles_y
         look.depth_lo, look.depth_scale = lo, 4294967040.0 / (hi - lo)
@@ -255,7 +316,9 @@ class Renderer:
             self.shadow = wp.zeros((nz, nx), dtype=float, device=self.device)
             self.shadow_tmp = wp.zeros((nz, nx), dtype=float, device=self.device)
 
-        segments = [seg for box in ([(lower, upper)] if s.container else []) + list(extra_boxes) for seg in _box_edges(*box)]
+        boxes = [(lower, upper)] if s.container else []
+        boxes += [(b.lower, b.upper) for b in solids if b.shape == "box"]  # a box's edges show its shape in flat shading
+        segments = [seg for box in boxes for seg in _box_edges(*box)]
         ends = [self._project_segment(a, b, eye, right, up, forward, cam) for a, b in segments]
         ends = [e for e in ends if e is not None]
         look.edge_count = len(ends)
@@ -263,6 +326,12 @@ class Renderer:
         b = np.array([e[1] for e in ends] or [[0.0, 0.0, 1.0]], np.float32)
         self.edge_a = wp.array(a, dtype=wp.vec3, device=self.device)
         self.edge_b = wp.array(b, dtype=wp.vec3, device=self.device)
+        look.solid_count = len(solids)
+        look.solid_color = wp.vec3(*SOLID_COLOR)
+        ends = [b.corners() for b in solids] or [((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))]
+        self.solid_kind = wp.array([SOLID_SHAPES[b.shape] for b in solids] or [0], dtype=int, device=self.device)
+        self.solid_a = wp.array(np.array([e[0] for e in ends], np.float32), dtype=wp.vec3, device=self.device)
+        self.solid_b = wp.array(np.array([e[1] for e in ends], np.float32), dtype=wp.vec3, device=self.device)
         self.look = look
 
     @staticmethod
@@ -280,23 +349,24 @@ class Renderer:
                 for p in (pa, pb)]
 
     # -- one frame
-    def launch(self, particles: Particles, camera: Camera, lower, upper, *, boxes=()):
-        """Launch one frame's kernels (no read-back, no waiting); lower/upper: the container [m]; boxes: more boxes
-        (lower, upper) whose edges are drawn, e.g. colliders."""
+    def launch(self, particles: Particles, camera: Camera, lower, upper, *, solids=()):
+        """Launch one frame's kernels (no read-back, no waiting); lower/upper: the container [m]; solids: Solid
+        colliders, drawn opaque (boxes with their edges too)."""
         x = particles.positions
         n = len(x) if not isinstance(x, wp.array) else x.shape[0]
         self._reserve(n)
-        self._view(camera, lower, upper, boxes)
+        self._view(camera, lower, upper, solids)
         with wp.ScopedDevice(self.device):
             x = self._per_particle("x", x, n, wp.vec3, None)
             r = self._per_particle("r", particles.radii, n, float, None)
             col = self._per_particle("color", particles.colors, n, wp.vec3, DEFAULT_COLOR)
             alpha = self._per_particle("alpha", particles.opacities, n, float, 1.0)
             vel = self._per_particle("v", particles.velocities, n, wp.vec3, (0.0, 0.0, 0.0))
+            smax = self._per_particle("speed_max", particles.speed_max, n, float, 0.0)
             self.pair_count.zero_()
             self.keys.fill_(_SENTINEL)
             if n:
-                wp.launch(rk.project_particles, n, [x, r, col, alpha, vel, self.cam, self.look, self.capacity],
+                wp.launch(rk.project_particles, n, [x, r, col, alpha, vel, smax, self.cam, self.look, self.capacity],
                           [self.rgba, self.zmin, self.pair_count, self.keys, self.values])
                 wp.utils.radix_sort_pairs(self.keys, self.values, self.capacity, end_bit=32 + self.tile_bits)
             self.tile_start.zero_()
@@ -312,20 +382,20 @@ class Renderer:
             s = self.settings
             wp.launch(rk.render_pixels, (s.height, s.width),
                       [self.cam, self.look, self.tile_start, self.tile_end, self.values, x, r, self.rgba, self.zmin,
-                       self.edge_a, self.edge_b, self.shadow],
+                       self.edge_a, self.edge_b, self.solid_kind, self.solid_a, self.solid_b, self.shadow],
                       [self.image_buf, self.depth_buf, self.id_buf])
 
-    def render(self, particles: Particles, camera: Camera, lower, upper, *, boxes=()) -> np.ndarray:
+    def render(self, particles: Particles, camera: Camera, lower, upper, *, solids=()) -> np.ndarray:
         """One frame as sRGB pixels, shape (height, width, 3), uint8.
 
         The pair buffer is sized from the previous frame; a frame that needed more is rendered again with room
         (the count is read with the image, so the kernel path itself never waits on the device).
         """
-        self.launch(particles, camera, lower, upper, boxes=boxes)
+        self.launch(particles, camera, lower, upper, solids=solids)
         self.pairs_needed = int(self.pair_count.numpy()[0])
         if self.pairs_needed > self.capacity:
             self._grow(int(self.pairs_needed * 1.25) + 1024)
-            self.launch(particles, camera, lower, upper, boxes=boxes)
+            self.launch(particles, camera, lower, upper, solids=solids)
         return self.image_buf.numpy().copy()  # on the CPU numpy() is a view of the buffer the next frame overwrites
 
     def depth(self) -> np.ndarray:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .render import DEFAULT_COLOR, Camera, Particles
+from .render import DEFAULT_COLOR, Camera, Particles, Solid
 
 CONTAINER_NAMES = re.compile(r"(container|domain|tank)", re.IGNORECASE)
 VIDEO_SUFFIXES = (".mp4", ".gif")
@@ -30,7 +30,8 @@ class _PointsPrim:
 
 
 class StageReader:
-    """The particles of every UsdGeom.Points prim of a stage, frame by frame, with its container and camera."""
+    """The particles of every UsdGeom.Points prim of a stage, frame by frame, with its container, colliders and
+    camera."""
 
     def __init__(self, path: str | Path):
         from pxr import Tf, Usd, UsdGeom
@@ -62,11 +63,15 @@ class StageReader:
         return Usd.TimeCode.Default() if np.isnan(t) else Usd.TimeCode(t)
 
     def frame(self, t: float) -> Particles:
-        """All Points prims at time t, in world space, joined into one set of particles."""
+        """All Points prims at time t, in world space, joined into one set of particles.
+
+        Material ids come from an int primvar ``materialId`` whose ``customData.materialNames`` names them (as
+        pbf-warp writes it), joined over the prims into one list of names; -1 where a prim has none."""
         from pxr import UsdGeom
 
         code = self._code(t)
         parts = []
+        names: list[str] = []
         for p in self.prims:
             x = p.points.GetPointsAttr().Get(code)
             if x is None or len(x) == 0:
@@ -82,17 +87,57 @@ class StageReader:
             api = UsdGeom.PrimvarsAPI(p.prim)
             color = _per_point(_primvar(api, "displayColor", code), n, None, width=3)
             alpha = _per_point(_primvar(api, "displayOpacity", code), n, None)
+            ids = np.full(n, -1, np.int64)
+            mat = api.GetPrimvar("materialId")
+            local = mat.GetAttr().GetCustomDataByKey("materialNames") if mat else None
+            raw = _per_point(_primvar(api, "materialId", code), n, None) if local else None
+            if raw is not None:
+                for k, name in enumerate(local):
+                    if name not in names:
+                        names.append(name)
+                    ids[raw == k] = names.index(name)
             m = np.asarray(UsdGeom.Xformable(p.prim).ComputeLocalToWorldTransform(code), dtype=np.float64)
             if not np.allclose(m, np.eye(4)):
                 x = x @ m[:3, :3] + m[3, :3]
                 v = v @ m[:3, :3]
                 r = r * abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)
             parts.append((x, r, np.broadcast_to(DEFAULT_COLOR if color is None else color, (n, 3)),
-                          np.ones(n) if alpha is None else alpha, v))
+                          np.ones(n) if alpha is None else alpha, v, ids))
         if not parts:
             return Particles(np.zeros((0, 3), np.float32), np.zeros(0, np.float32))
         x, r, c, a, v = (np.concatenate([part[k] for part in parts]).astype(np.float32) for k in range(5))
-        return Particles(x, r, colors=c, opacities=a, velocities=v)
+        ids = np.concatenate([part[5] for part in parts]).astype(np.int32)
+        return Particles(x, r, colors=c, opacities=a, velocities=v, material_ids=ids, material_names=tuple(names))
+
+    def material_names(self) -> tuple[str, ...]:
+        """The names of the materials of the first frame's particles (empty if the stage names none)."""
+        return self.frame(self.times()[0]).material_names
+
+    def solids(self) -> list[Solid]:
+        """The stage's visible UsdGeom.Cube and UsdGeom.Sphere prims but the container (pbf-warp writes its
+        colliders as /World/Colliders/Box_<i> and Sphere_<i>), as Solids in world space: a cube by its
+        axis-aligned world bounds, a sphere by its centre and its radius times the transform's scale."""
+        from pxr import Gf, Usd, UsdGeom
+
+        code = Usd.TimeCode.Default()
+        cache = UsdGeom.BBoxCache(code, [UsdGeom.Tokens.default_, UsdGeom.Tokens.render, UsdGeom.Tokens.proxy])
+        solids = []
+        for prim in self.stage.Traverse():
+            if CONTAINER_NAMES.search(prim.GetName()) or not (prim.IsA(UsdGeom.Cube) or prim.IsA(UsdGeom.Sphere)):
+                continue
+            if UsdGeom.Imageable(prim).ComputeVisibility(code) == UsdGeom.Tokens.invisible:
+                continue
+            if prim.IsA(UsdGeom.Cube):
+                rng = cache.ComputeWorldBound(prim).ComputeAlignedRange()
+                if not rng.IsEmpty():
+                    solids.append(Solid("box", lower=tuple(map(float, rng.GetMin())), upper=tuple(map(float, rng.GetMax()))))
+            else:
+                m = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(code)
+                scale = abs(np.linalg.det(np.asarray(m, float)[:3, :3])) ** (1.0 / 3.0)
+                radius = UsdGeom.Sphere(prim).GetRadiusAttr().Get(code)
+                center = m.Transform(Gf.Vec3d(0.0, 0.0, 0.0))
+                solids.append(Solid("sphere", center=tuple(map(float, center)), radius=float(radius) * scale))
+        return solids
 
     def _fallback_width(self, x) -> float:
         return float(np.linalg.norm(x.max(0) - x.min(0))) / 200.0 or 0.01

@@ -372,7 +372,7 @@ def _parse_particles(c: _Checker, raw: dict) -> ParticleParams:
 
 
 _MATERIAL_KEYS = {"kind", "density", "viscosity", "vorticity", "cohesion", "scorr_k", "scorr_n", "scorr_dq", "color",
-                  "color_scheme", "speed_max"}
+                  "color_scheme", "speed_max", "opacity"}
 
 
 def _parse_materials(c: _Checker, raw: dict) -> dict[str, Material]:
@@ -398,6 +398,7 @@ def _parse_materials(c: _Checker, raw: dict) -> dict[str, Material]:
             color=color,
             color_scheme=c.string(entry, p, "color_scheme", base.color_scheme, choices=(COLOR_MATERIAL, COLOR_VELOCITY)),
             speed_max=_num(c, entry, p, "speed_max", base.speed_max, _positive),
+            opacity=_num(c, entry, p, "opacity", base.opacity, (lambda v: 0 <= v <= 1, "in [0, 1]")),
         )
     return materials
 

@@ -1,5 +1,6 @@
 """The renderer's geometry against analytic references (no golden images): silhouettes, highlights, occlusion,
-order of translucent layers, and the velocity scheme."""
+order of translucent layers, the velocity scheme, solid colliders, and the per-material look (colour scheme and
+opacity per material) as compositing facts."""
 
 import math
 from dataclasses import replace
@@ -8,7 +9,9 @@ import numpy as np
 import pytest
 
 from helpers import CUDA
-from pbf_warp.render import Camera, Particles, Renderer, RenderSettings
+from pbf_warp.materials import builtin_material
+from pbf_warp.preview import material_look, stage_look
+from pbf_warp.render import Camera, Particles, Renderer, RenderSettings, Solid
 
 BARE = dict(floor=False, shadow=False, container=False)
 LOWER, UPPER = (-1.0, -1.0, -3.0), (1.0, 1.0, 0.0)  # a box around the test spheres (depth range of the sort key)
@@ -16,12 +19,13 @@ CAMERA = Camera(position=(0.0, 0.0, 0.0), target=(0.0, 0.0, -1.0), fov=40.0)
 DEVICES = ["cpu"] + (["cuda"] if CUDA else [])
 
 
-def render(centers, radii, *, colors=None, opacities=None, velocities=None, device="cpu", **settings):
+def render(centers, radii, *, colors=None, opacities=None, velocities=None, particle_speed_max=None, solids=(),
+           device="cpu", **settings):
     s = RenderSettings(**{"width": 320, "height": 240, "shading": "flat", **BARE, **settings})
     r = Renderer(s, device=device)
     p = Particles(np.asarray(centers, np.float32), np.asarray(radii, np.float32), colors=colors, opacities=opacities,
-                  velocities=velocities)
-    image = r.render(p, CAMERA, LOWER, UPPER)
+                  velocities=velocities, speed_max=particle_speed_max)
+    image = r.render(p, CAMERA, LOWER, UPPER, solids=solids)
     return r, image
 
 
@@ -188,3 +192,98 @@ def test_floor_shadow_falls_along_the_light():
     f = focal_px()
     expected = 160 + f * (rel @ right) / (rel @ fwd), 120 - f * (rel @ up) / (rel @ fwd)
     assert math.dist((xs.mean() + 0.5, ys.mean() + 0.5), expected) < 3.0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_sphere_collider_hides_the_particle_behind_it_with_its_projected_silhouette(device):
+    """A solid sphere between the camera and a particle: the particle's disc loses exactly the collider's projected
+    disc (radius f tan(asin(R / d)) to within 1 px), where the depth is the collider's nearest point; a particle
+    in front of the collider is drawn over it."""
+    ball = Solid("sphere", center=(0.0, 0.0, -2.0), radius=0.2)
+    far = [[0.0, 0.0, -3.0]]
+    alone, _ = render(far, [0.5], device=device)
+    hidden, img = render(far, [0.5], solids=[ball], device=device)
+    covered = (alone.first_id() == 0) & (hidden.first_id() == -1)
+    expected = focal_px() * math.tan(math.asin(0.2 / 2.0))
+    assert abs(math.sqrt(covered.sum() / math.pi) - expected) < 1.0, (math.sqrt(covered.sum() / math.pi), expected)
+    ys, xs = np.nonzero(covered)
+    assert abs(xs.mean() + 0.5 - 160.0) < 0.5 and abs(ys.mean() + 0.5 - 120.0) < 0.5
+    assert hidden.depth()[120, 160] == pytest.approx(1.8, abs=1e-3)
+    assert np.array_equal(hidden.first_id() == 0, (alone.first_id() == 0) & ~covered)  # the rest is still seen
+    # opaque grey where the collider is, not the particle's blue
+    px = img[covered].astype(int)
+    assert np.all(np.abs(px[:, 0] - px[:, 2]) < 20)
+    # in front of the collider, the particle wins
+    front, _ = render([[0.0, 0.0, -1.0]], [0.05], solids=[ball], device=device)
+    assert front.first_id()[120, 160] == 0 and front.depth()[120, 160] == pytest.approx(0.95, abs=1e-3)
+
+
+def test_box_collider_silhouette_is_its_projected_corners_and_it_occludes():
+    """A solid box seen from off its axis: the pixels it covers span the projected corners' extent (within 1 px),
+    the front face is at its depth, and a particle behind the box is hidden where the box covers it."""
+    lower, upper = (-0.35, -0.3, -2.6), (0.05, 0.2, -2.0)
+    box = Solid("box", lower=lower, upper=upper)
+    r, _ = render([[-0.15, -0.05, -3.2]], [0.3], solids=[box], shading="diffuse")
+    solid = (r.first_id() == -1) & (r.depth() < 1e29)
+    corners = np.array([[x, y, z] for x in (lower[0], upper[0]) for y in (lower[1], upper[1]) for z in (lower[2], upper[2])])
+    px = np.array([to_pixel(c) for c in corners])
+    ys, xs = np.nonzero(solid)
+    assert abs(xs.min() - px[:, 0].min()) <= 1.0 and abs(xs.max() + 1 - px[:, 0].max()) <= 1.0, (xs.min(), xs.max(), px)
+    assert abs(ys.min() - px[:, 1].min()) <= 1.0 and abs(ys.max() + 1 - px[:, 1].max()) <= 1.0, (ys.min(), ys.max(), px)
+    cx, cy = (int(v) for v in to_pixel((-0.15, -0.05, -2.0)))
+    assert r.depth()[cy, cx] == pytest.approx(2.0, abs=1e-4)
+    # the particle behind shows only outside the box's silhouette
+    alone, _ = render([[-0.15, -0.05, -3.2]], [0.3])
+    seen = alone.first_id() == 0
+    assert np.array_equal(r.first_id() == 0, seen & ~solid) and (seen & solid).sum() > 1000
+
+
+def test_per_particle_velocity_scheme_in_material_mode():
+    """speed_max > 0 colours that particle by speed (and scales its opacity), the others keep their own colour."""
+    red = (1.0, 0.0, 0.0)
+    centers = [[-0.4, 0.0, -2.5], [0.0, 0.0, -2.5], [0.4, 0.0, -2.5]]
+    v = [[2.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    renderer, _ = render(centers, [0.15] * 3, colors=[red] * 3, opacities=[0.8] * 3, velocities=v,
+                         particle_speed_max=[0.0, 4.0, 1.0], alpha_min=0.25)
+    rgba = renderer.rgba.numpy()
+    assert np.allclose(rgba[0], [1.0, 0.0, 0.0, 0.8])  # its own colour, though fast
+    assert rgba[1, 3] == pytest.approx(0.8 * (1.0 - 0.75 * 0.5))  # half speed: the scheme's opacity times its own
+    assert rgba[1, 2] > rgba[1, 0]  # a blue of the scheme
+    assert rgba[2, 3] == pytest.approx(0.8) and rgba[2, 2] > rgba[2, 0]  # at rest: the slow end, its opacity
+
+
+def test_translucent_material_shows_the_opaque_pearl_inside_it():
+    """A milk tea drawn at opacity 0.3 (material_look with a per-material flag) over an opaque boba pearl inside
+    it: front to back, 0.3 tea + 0.7 pearl where both are, and 0.3 tea + 0.7 sky where the tea alone is."""
+    tea, boba = builtin_material("milk_tea"), builtin_material("boba")
+    settings = RenderSettings(material_opacity=(("milk_tea", 0.3),), material_schemes=(("boba", "material"),))
+    colors, alpha, smax = material_look(settings, [tea, boba], 1.0)
+    assert alpha.tolist() == pytest.approx([0.3, 1.0]) and smax.tolist() == [0.0, 0.0]
+    centers = [[0.0, 0.0, -2.5], [0.0, 0.0, -2.5]]  # the pearl at the tea's centre
+    r, img = render(centers, [0.6, 0.2], colors=colors, opacities=alpha)
+    _, sky = render([[0.0, 0.0, 5.0]], [0.1])
+    lin = srgb_to_linear(img)
+    both = np.array(tea.color) * 0.3 + np.array(boba.color) * 0.7
+    assert np.allclose(lin[120, 160], both, atol=0.01)
+    x = 160 + int(0.8 * focal_px() * math.tan(math.asin(0.6 / 2.5)))  # inside the tea, outside the pearl
+    assert np.allclose(lin[120, x], 0.3 * np.array(tea.color) + 0.7 * srgb_to_linear(sky[120, x]), atol=0.01)
+    # opaque, the tea hides the pearl entirely
+    r, img = render(centers, [0.6, 0.2], colors=colors, opacities=[1.0, 1.0])
+    assert np.allclose(srgb_to_linear(img[120, 160]), tea.color, atol=0.01)
+    # the materials' own schemes and opacities without flags: boba by speed, both opaque
+    colors, alpha, smax = material_look(RenderSettings(), [tea, boba], 1.5)
+    assert alpha.tolist() == [1.0, 1.0] and smax.tolist() == [0.0, 1.5]
+
+
+def test_stage_look_changes_only_the_materials_it_names():
+    """On a stage's particles: --opacity NAME=A sets that material's opacity only, --color NAME=velocity makes only
+    that material's speed_max positive (over opacity A or 1), everything else keeps the stage's values."""
+    ids = np.array([0, 0, 1, 1, 2], np.int32)
+    p = Particles(np.zeros((5, 3), np.float32), np.full(5, 0.01, np.float32), colors=np.full((5, 3), 0.5, np.float32),
+                  opacities=np.array([1.0, 1.0, 0.4, 0.4, 0.9], np.float32), velocities=np.zeros((5, 3), np.float32),
+                  material_ids=ids, material_names=("milk_tea", "boba", "water"))
+    s = RenderSettings(material_opacity=(("milk_tea", 0.25),), material_schemes=(("boba", "velocity"),))
+    q = stage_look(p, s, 2.0)
+    assert q.opacities.tolist() == pytest.approx([0.25, 0.25, 1.0, 1.0, 0.9])
+    assert q.speed_max.tolist() == [0.0, 0.0, 2.0, 2.0, 0.0]
+    assert stage_look(p, RenderSettings(), 2.0) is p
