@@ -3,7 +3,8 @@
 ``Renderer.render(particles, camera, lower, upper, solids=...)`` draws one frame: every particle a sphere (exact
 silhouette and depth, nearer ones hiding farther ones), shaded flat, diffuse or Blinn-Phong, coloured by its
 material or by its speed (faster more transparent), composited front to back; solid colliders (boxes and spheres,
-opaque, shaded like the particles), the container's edges, a checker floor and the particles' soft shadow on it. The launches allocate nothing and never wait for the device; the image is read back at the end.
+opaque, shaded like the particles), the container's edges, a checker floor and the particles' soft shadow on it.
+The launches allocate nothing and never wait for the device; the image is read back at the end.
 
 Screen-space binning: each sphere's exact bounding box is cut into 8 x 8 pixel tiles and one radix sort puts each
 tile's spheres in depth order, so a pixel tests only the spheres that can cover it, nearest first, and stops as soon
@@ -317,7 +318,7 @@ class Renderer:
             self.shadow_tmp = wp.zeros((nz, nx), dtype=float, device=self.device)
 
         boxes = [(lower, upper)] if s.container else []
-        boxes += [(b.lower, b.upper) for b in solids if b.shape == "box"]  # a box's edges show its shape in flat shading
+        boxes += [(b.lower, b.upper) for b in solids if b.shape == "box"]  # edges: a box's shape even in flat shading
         segments = [seg for box in boxes for seg in _box_edges(*box)]
         ends = [self._project_segment(a, b, eye, right, up, forward, cam) for a, b in segments]
         ends = [e for e in ends if e is not None]

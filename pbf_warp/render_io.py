@@ -130,7 +130,8 @@ class StageReader:
             if prim.IsA(UsdGeom.Cube):
                 rng = cache.ComputeWorldBound(prim).ComputeAlignedRange()
                 if not rng.IsEmpty():
-                    solids.append(Solid("box", lower=tuple(map(float, rng.GetMin())), upper=tuple(map(float, rng.GetMax()))))
+                    lo, hi = (tuple(map(float, v)) for v in (rng.GetMin(), rng.GetMax()))
+                    solids.append(Solid("box", lower=lo, upper=hi))
             else:
                 m = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(code)
                 scale = abs(np.linalg.det(np.asarray(m, float)[:3, :3])) ** (1.0 / 3.0)
