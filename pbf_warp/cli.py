@@ -98,7 +98,7 @@ def _add_look_arguments(p):
                         "by speed, faster particles lighter and more transparent); MATERIAL=material|velocity sets "
                         "one material's scheme (repeatable)")
     g.add_argument("--opacity", action="append", default=None, metavar="MATERIAL=A",
-                   help="draw MATERIAL's particles with opacity A in [0, 1], e.g. milk_tea=0.3 (repeatable)")
+                   help="draw MATERIAL's particles with opacity A in [0, 1], e.g. milk_tea=0.06 (repeatable)")
     g.add_argument("--speed-max", type=float, default=None, metavar="M/S",
                    help="speed at the fast end of --color velocity (default: sqrt(2 g H) of the container height H)")
     g.add_argument("--no-shadow", action="store_true", help="no soft shadow on the floor")
@@ -248,7 +248,7 @@ def _look(args):
         except ValueError:
             alpha = None
         if not (sep and name) or alpha is None or not 0.0 <= alpha <= 1.0:
-            raise BadInput(f"--opacity {value}: expected MATERIAL=A with A in [0, 1], e.g. milk_tea=0.3")
+            raise BadInput(f"--opacity {value}: expected MATERIAL=A with A in [0, 1], e.g. milk_tea=0.06")
         opacity[name] = alpha
     return RenderSettings(width=width, height=height, shading=args.shading, color=color, speed_max=args.speed_max,
                           shadow=not args.no_shadow, floor=not args.no_floor, container=not args.no_container,
