@@ -346,9 +346,14 @@ def nearest_edge(edge_a: wp.array(dtype=wp.vec3), edge_b: wp.array(dtype=wp.vec3
     """
     best_z = float(1.0e30)
     best_a = float(0.0)
+    reach = look.edge_half_px + 0.5  # no coverage beyond this distance [px]
     for e in range(look.edge_count):
         a = edge_a[e]
         b = edge_b[e]
+        if px[0] < wp.min(a[0], b[0]) - reach or px[0] > wp.max(a[0], b[0]) + reach:
+            continue
+        if px[1] < wp.min(a[1], b[1]) - reach or px[1] > wp.max(a[1], b[1]) + reach:
+            continue
         ab = wp.vec2(b[0] - a[0], b[1] - a[1])
         ap = wp.vec2(px[0] - a[0], px[1] - a[1])
         len2 = wp.dot(ab, ab)
@@ -356,7 +361,7 @@ def nearest_edge(edge_a: wp.array(dtype=wp.vec3), edge_b: wp.array(dtype=wp.vec3
         if len2 > 0.0:
             s = wp.clamp(wp.dot(ap, ab) / len2, 0.0, 1.0)
         dist = wp.length(ap - ab * s)
-        cover = wp.clamp(look.edge_half_px + 0.5 - dist, 0.0, 1.0)
+        cover = wp.clamp(reach - dist, 0.0, 1.0)
         if cover > 0.0:
             z = 1.0 / wp.lerp(a[2], b[2], s)
             if z < best_z:
@@ -368,19 +373,25 @@ def nearest_edge(edge_a: wp.array(dtype=wp.vec3), edge_b: wp.array(dtype=wp.vec3
 @wp.func
 def nearest_solid(
     d: wp.vec3,
+    px: wp.vec2,
     cam: RenderCamera,
     look: RenderLook,
     solid_kind: wp.array(dtype=int),
     solid_a: wp.array(dtype=wp.vec3),
     solid_b: wp.array(dtype=wp.vec3),
+    solid_rect: wp.array(dtype=wp.vec4),
 ):
     """The nearest solid collider on the ray from the eye along d: (distance along the ray [m], outward normal);
     distance 1e30 if none. A box (SOLID_BOX, corners a and b) is cut by the slab method: the ray is inside the
     box between the largest entry and the smallest exit of the three axis slabs. A sphere (SOLID_SPHERE, centre a,
-    radius b[0]) as the particles are. Solids that hold the eye are not drawn."""
+    radius b[0]) as the particles are. Solids that hold the eye are not drawn. solid_rect: each solid's screen
+    rectangle (x0, y0, x1, y1) [px], or one holding the screen; a pixel centre px outside it skips the solid."""
     best = float(1.0e30)
     normal = wp.vec3(0.0)
     for k in range(look.solid_count):
+        rect = solid_rect[k]
+        if px[0] < rect[0] or px[1] < rect[1] or px[0] > rect[2] or px[1] > rect[3]:
+            continue
         a = solid_a[k]
         b = solid_b[k]
         if solid_kind[k] == SOLID_SPHERE:
@@ -465,6 +476,7 @@ def render_pixels(
     solid_kind: wp.array(dtype=int),
     solid_a: wp.array(dtype=wp.vec3),
     solid_b: wp.array(dtype=wp.vec3),
+    solid_rect: wp.array(dtype=wp.vec4),
     shadow: wp.array2d(dtype=float),
     # outputs
     image: wp.array3d(dtype=wp.uint8),
@@ -482,7 +494,8 @@ def render_pixels(
     d = wp.normalize(cam.forward + cam.right * sx + cam.up * sy)
     cos_f = wp.dot(d, cam.forward)
     bg = background(d, cam, look, shadow)
-    t_solid, n_solid = nearest_solid(d, cam, look, solid_kind, solid_a, solid_b)
+    pc = wp.vec2(float(px) + 0.5, float(py) + 0.5)
+    t_solid, n_solid = nearest_solid(d, pc, cam, look, solid_kind, solid_a, solid_b, solid_rect)
     if t_solid < 1.0e29 and t_solid * cos_f < bg[3]:  # a collider in front of the floor or sky
         c = shade_surface(look.solid_color, n_solid, -d, look)
         bg = wp.vec4(c[0], c[1], c[2], t_solid * cos_f)
@@ -491,7 +504,7 @@ def render_pixels(
     buf_z = wp.vec4(0.0)
     buf_i = wp.vec4i(0)
     count = int(0)
-    edge = nearest_edge(edge_a, edge_b, wp.vec2(float(px) + 0.5, float(py) + 0.5), look)
+    edge = nearest_edge(edge_a, edge_b, pc, look)
     if edge[1] > 0.0 and edge[0] < z_cap * 1.0001:
         buf_z[0] = edge[0]
         buf_i[0] = HIT_EDGE

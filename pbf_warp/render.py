@@ -219,6 +219,7 @@ class Renderer:
         self.solid_kind = wp.zeros(1, dtype=int, device=d)
         self.solid_a = wp.zeros(1, dtype=wp.vec3, device=d)
         self.solid_b = wp.zeros(1, dtype=wp.vec3, device=d)
+        self.solid_rect = wp.zeros(1, dtype=wp.vec4, device=d)
         self.shadow = wp.zeros((1, 1), dtype=float, device=d)
         self.shadow_tmp = wp.zeros((1, 1), dtype=float, device=d)
         self.particle_count = -1
@@ -333,7 +334,26 @@ class Renderer:
         self.solid_kind = wp.array([SOLID_SHAPES[b.shape] for b in solids] or [0], dtype=int, device=self.device)
         self.solid_a = wp.array(np.array([e[0] for e in ends], np.float32), dtype=wp.vec3, device=self.device)
         self.solid_b = wp.array(np.array([e[1] for e in ends], np.float32), dtype=wp.vec3, device=self.device)
+        rects = [self._screen_rect(b, eye, right, up, forward, cam) for b in solids] or [(0.0, 0.0, 0.0, 0.0)]
+        self.solid_rect = wp.array(np.array(rects, np.float32), dtype=wp.vec4, device=self.device)
         self.look = look
+
+    @staticmethod
+    def _screen_rect(solid: Solid, eye, right, up, forward, cam):
+        """A screen rectangle (x0, y0, x1, y1) [px] that holds the solid's image: the extent of its bounding box's
+        projected corners, a pixel wider; the whole screen (and more) if a corner is not in front of the camera."""
+        if solid.shape == "sphere":
+            c, r = np.asarray(solid.center, float), float(solid.radius)
+            lo, hi = c - r, c + r
+        else:
+            lo, hi = np.asarray(solid.lower, float), np.asarray(solid.upper, float)
+        corners = _box_edges(lo, hi).reshape(-1, 3) - eye
+        z = corners @ forward
+        if z.min() <= cam.near:
+            return (-1e30, -1e30, 1e30, 1e30)
+        sx = 0.5 * cam.width + (corners @ right) / z * cam.focal_px
+        sy = 0.5 * cam.height - (corners @ up) / z * cam.focal_px
+        return (sx.min() - 1.0, sy.min() - 1.0, sx.max() + 1.0, sy.max() + 1.0)
 
     @staticmethod
     def _project_segment(a, b, eye, right, up, forward, cam):
@@ -383,7 +403,8 @@ class Renderer:
             s = self.settings
             wp.launch(rk.render_pixels, (s.height, s.width),
                       [self.cam, self.look, self.tile_start, self.tile_end, self.values, x, r, self.rgba, self.zmin,
-                       self.edge_a, self.edge_b, self.solid_kind, self.solid_a, self.solid_b, self.shadow],
+                       self.edge_a, self.edge_b, self.solid_kind, self.solid_a, self.solid_b,
+                       self.solid_rect, self.shadow],
                       [self.image_buf, self.depth_buf, self.id_buf])
 
     def render(self, particles: Particles, camera: Camera, lower, upper, *, solids=()) -> np.ndarray:
