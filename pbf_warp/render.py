@@ -224,7 +224,7 @@ class Renderer:
         self.shadow_tmp = wp.zeros((1, 1), dtype=float, device=d)
         self.particle_count = -1
         self.capacity = 0
-        self._staged = {}
+        self._staged, self._staged_constant = {}, {}
         self._view_key = None
         self.pairs_needed = 0
 
@@ -235,7 +235,7 @@ class Renderer:
             self.particle_count = n
             self.rgba = wp.zeros(max(n, 1), dtype=wp.vec4, device=d)
             self.zmin = wp.zeros(max(n, 1), dtype=float, device=d)
-            self._staged = {}
+            self._staged, self._staged_constant = {}, {}
         if self.capacity < max(4 * n, 1024):
             self._grow(max(4 * n, 1024))
 
@@ -253,11 +253,15 @@ class Renderer:
             value = value.numpy()
         width = 3 if dtype == wp.vec3 else 1
         arr = np.asarray(default if value is None else value, dtype=np.float32).reshape(-1, width)
-        arr = np.ascontiguousarray(np.broadcast_to(arr, (n, width)))
+        constant = tuple(arr[0].tolist()) if len(arr) == 1 else None  # one value for all: copied once, not per frame
         buf = self._staged.get(name)
         if buf is None:
             buf = self._staged[name] = wp.zeros(max(n, 1), dtype=dtype, device=self.device)
+        elif constant is not None and self._staged_constant.get(name) == constant:
+            return buf
+        self._staged_constant[name] = constant
         if n:
+            arr = np.ascontiguousarray(np.broadcast_to(arr, (n, width)))
             buf.assign(arr if width == 3 else arr[:, 0])
         return buf
 

@@ -287,3 +287,15 @@ def test_stage_look_changes_only_the_materials_it_names():
     assert q.opacities.tolist() == pytest.approx([0.25, 0.25, 1.0, 1.0, 0.9])
     assert q.speed_max.tolist() == [0.0, 0.0, 2.0, 2.0, 0.0]
     assert stage_look(p, RenderSettings(), 2.0) is p
+
+
+def test_one_value_for_all_is_copied_once_and_changes_are_seen():
+    """A radius given as one number stays on the device between frames; a new number, or per-particle values,
+    replace it."""
+    r = Renderer(RenderSettings(width=320, height=240, shading="flat", **BARE))
+    x = np.array([[0.0, 0.0, -2.0]], np.float32)
+    sizes = []
+    for radius in (0.2, 0.2, 0.3, np.array([0.1], np.float32), 0.3):
+        r.render(Particles(x, radius), CAMERA, LOWER, UPPER)
+        sizes.append(int((r.first_id() == 0).sum()))
+    assert sizes[0] == sizes[1] < sizes[2] == sizes[4] and sizes[3] < sizes[0]
