@@ -42,6 +42,11 @@ class SolverPBF:
         n, d = model.particle_count, model.device
         h = model.smoothing_radius
         self.launch = Launcher(d, workers)
+        # Optional: an object whose after_delta(solver) is called after every delta p pass (the warm pass's and each
+        # iteration's), when solver.x_pred holds the new positions; a distributed run refreshes its ghosts there
+        # (pbf_warp.distributed). model.particle_count may be lowered below the capacity allocated here: every
+        # launch and the hash grid then take only the first particle_count particles.
+        self.hooks = None
         wp.load_module(pbf, device=d)  # compile before any threaded launch
         if model.body_count:
             wp.load_module(rigid, device=d)
@@ -114,6 +119,8 @@ class SolverPBF:
         for it in range(self.iterations):  # a fixed number of times:
             self._lambda(it)  # lambda,
             self._delta(state_in, it)  # delta p and collisions,
+            if self.hooks is not None:
+                self.hooks.after_delta(self)
             self._shape_match(state_in)  # then rigid bodies made rigid again
         self._update_velocity(state_in)  # 4. v = (x* - x) / dt, contacts,
         self._vorticity()  # vorticity confinement,
@@ -128,7 +135,8 @@ class SolverPBF:
 
     def _find_neighbors(self):
         n = self.model.particle_count
-        self.grid.build(self.x_pred, self.model.smoothing_radius)
+        points = self.x_pred if n == self.x_pred.shape[0] else self.x_pred[:n]  # the active particles only
+        self.grid.build(points, self.model.smoothing_radius)
         self.launch(pbf.build_neighbors, n, [self.grid.id, self.x_pred, self.constants],
                     [self.neighbors.count, self.neighbors.index])
 
@@ -144,6 +152,8 @@ class SolverPBF:
                     [self.neighbors, state_in.particle_x, self.x_pred, self.lam, m.particles, m.boundary, c, 0.0],
                     [self.x_iter])
         self.x_pred, self.x_iter = self.x_iter, self.x_pred
+        if self.hooks is not None:
+            self.hooks.after_delta(self)
 
     def _lambda(self, it: int):
         m, c, n = self.model, self.constants, self.model.particle_count

@@ -39,3 +39,32 @@ def merge(raw: dict, changes: dict) -> dict:
         else:
             out[key] = value
     return out
+
+
+# -- distributed runs (tests/test_distributed.py, tests/mpi_worker.py)
+EXACT_FRAMES = 1  # frames over which a distributed run must equal the single-rank one to float rounding
+DAM_BREAK_FRAMES = 18  # the dam break's front reaches the far wall at about frame 17
+
+
+def wide_tank():
+    """A low, wide block of water (30 x 6 x 4 particles, r = 1 cm) spreading in a tank 30 h long: wide enough
+    that 2 or 3 slabs with their halos each hold only part of it."""
+    return tank_scene(nx=30, ny=6, nz=4, radius=0.01, headroom=3.0,
+                      domain={"lower": [0.0, 0.0, 0.0], "upper": [1.2, 0.36, 0.08]},
+                      fluid=[{"material": "water", "lower": [0.0, 0.0, 0.0], "upper": [0.6, 0.12, 0.08]}])
+
+
+def dam_break_small():
+    """The bundled dam break at r = 8 mm (1458 particles)."""
+    from pbf_warp.scene import load_scene
+
+    return load_scene("dam_break", overrides={"particles.radius": 0.008})
+
+
+def dam_break_stats(x: np.ndarray, rho: np.ndarray, scene) -> tuple[float, float, float]:
+    """Front position [m] (pbf_warp.validation_cases.front_position), mean density / rho0 [-] and density error
+    mean |rho / rho0 - 1| [-] of a dam break frame."""
+    from pbf_warp.validation_cases import front_position
+
+    rho0 = scene.materials[scene.fluids[0].material].density
+    return front_position(x, scene.particles.radius), float(np.mean(rho) / rho0), float(np.mean(np.abs(rho / rho0 - 1)))

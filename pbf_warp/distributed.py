@@ -1,0 +1,622 @@
+"""One scene over several processes (MPI ranks), each on its own device: slab domain decomposition with ghosts.
+
+Run under MPI (``mpirun -n 4 pbf-warp run SCENE --distributed``); mpi4py is imported only here.
+
+**Decomposition.** The domain is cut along its longest axis into one slab per rank, rank r owning the particles
+whose coordinate on that axis lies in [bounds[r-1], bounds[r]) (the first and the last slab are open). The cuts
+are placed so that every rank owns about as many particles (a histogram of the coordinates, summed over the
+ranks), at the start and again whenever the most loaded rank holds more than (1 + rebalance_tolerance) times
+the mean; particles then migrate to their new owner.
+
+**Ghosts and the exchanges.** At the start of every substep each rank sends (i) the particles that left its slab
+to their new owner (migration: a particle has exactly one owner at any time, so none is lost or duplicated) and
+then (ii) a copy of every particle within a halo of width ``halo_layers`` h + 2 e of another rank's slab (its
+position, velocity and warm-start lambda sum; e is the largest predictor displacement |v + g dt| dt of the
+substep, over all ranks). The rank then runs the unchanged :class:`~pbf_warp.solver.SolverPBF` on its own
+particles plus these ghosts.
+
+A pass of the solver that reads its neighbours (within h) gives the right value to a particle only if every
+neighbour is present with the right inputs, so each such pass spoils one more layer h of the halo, from its outer
+edge inwards. A substep of the solver has 2 iterations + 5 such passes (warm start lambda and delta p, lambda
+and delta p of every iteration, then vorticity, vorticity confinement and XSPH), so two schemes are exact:
+
+* a halo as deep as the whole substep (2 iterations + 5 layers) with one exchange per substep (redundant
+  computation in the halo);
+* a shallower halo, with the ghosts' predicted positions x* refreshed from their owners between passes (the
+  solver's ``hooks.after_delta``, after each delta p pass). PBF's Jacobi iterations need the neighbours'
+  lambda; here the ghosts recompute their own lambda from refreshed positions, which is exact one layer deep,
+  so only x* travels (12 bytes a ghost) and never lambda.
+
+Every depth in between works too: :func:`exchange_schedule` tracks how deep each quantity of the substep is
+exact (:func:`halo_depths`, the pass structure of SolverPBF.step) and refreshes x* at the fewest delta p passes
+that keep every pass exact for the owned particles. The default depth is chosen by measurement (README,
+"Running on several processes"). The result is the single-rank one up to the summation order of the neighbour
+sums (float rounding), which tests/test_distributed.py checks.
+
+**Devices and buffers.** Each rank runs on ``cuda:<local rank>`` (ranks on one node share its GPUs in turn)
+or on the CPU, with the CPU's cores shared out between the node's ranks. The exchanges are host-staged: packed
+on the device (pbf_warp.kernels.distributed), copied to the host, sent with MPI.
+
+**Output.** Rank 0 gathers the particles, ordered by particle id, once per frame and writes the same stage as a
+single-rank run (pbf_warp.usd_export.UsdExporter): one /World/Fluid prim with every particle, in id order.
+
+Not supported in a distributed run: rigid bodies (their shape matching sums over a whole body), checkpoints and
+resume, the preview renderer, and CUDA graphs (the exchanges synchronise with the host between passes).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from .kernels import distributed as dk
+from .kernels import guards
+from .model import Model
+from .scene import Scene, SceneError, load_scene
+from .simulator import Simulator, resolve_device
+from .solver import SolverPBF
+
+HALO_LAYERS = 4  # default halo depth in h: the shallowest exact one, x* refreshed after every delta p pass
+REBALANCE_TOLERANCE = 0.10  # rebalance when the most loaded rank owns more than 1.1 x the mean
+HISTOGRAM_BINS = 8192  # bins of the particle-count histogram that places the cuts
+_RECORD = 8  # a particle on the wire: x (3), v (3), lambda sum (1) as float32 bits, and its id: 8 int32 words
+
+
+class DistributedError(RuntimeError):
+    """A distributed run cannot start here (no MPI, or a scene it does not support)."""
+
+
+def import_mpi():
+    """mpi4py's MPI module, or DistributedError saying how to get it."""
+    try:
+        from mpi4py import MPI
+    except ImportError as e:
+        raise DistributedError(f"--distributed needs mpi4py and an MPI library ({e}); install them with "
+                               "pip install 'pbf-warp[mpi]' and start the run with mpirun / mpiexec / srun") from None
+    return MPI
+
+
+# -- which passes a halo of a given depth keeps exact
+
+
+def halo_depths(iterations: int, warm_start: bool, chebyshev: bool, exchange: list[bool]) -> int:
+    """The depth [in h] of halo that one substep of SolverPBF.step needs, for x* refreshed at the delta p passes
+    where ``exchange`` is true (one entry per ``hooks.after_delta`` call: the warm pass if any, then each iteration).
+
+    A quantity is exact for particles at least D h inside the halo's outer edge; a pass that reads its neighbours
+    gives 1 + the largest D of what it reads, a pass that reads only the particle itself the largest D, and a
+    refresh sets x* back to 0. Returns the largest D reached by anything, which the halo must cover.
+    """
+    d = {"x": 0, "v": 0, "lam_acc": 0}
+    hooks = iter(exchange)
+    worst = 0
+
+    def nbr(*names):
+        nonlocal worst
+        out = 1 + max(d[n] for n in names)
+        worst = max(worst, out)
+        return out
+
+    d["xp"] = max(d["x"], d["v"])  # predict_positions
+    d["lam"] = 0  # zeroed without a warm start
+    if warm_start:
+        d["lam"] = nbr("xp", "lam_acc")  # warm_start_lambda
+        d["xp"] = nbr("x", "xp", "lam")  # compute_delta_and_collide, no s_corr
+        if next(hooks):
+            d["xp"] = 0
+    d["xc"] = 0
+    for it in range(iterations):
+        lam = nbr("xp")  # compute_lambda (density and lambda)
+        d["rho_s"] = lam
+        d["lam_acc"] = max(d["lam"] if it == 0 else d["lam_acc"], lam)
+        d["lam"] = lam
+        xi = nbr("x", "xp", "lam")  # compute_delta_and_collide
+        if not chebyshev:
+            d["xp"] = xi
+        elif it == 0:
+            d["xc"], d["xp"] = d["xp"], xi
+        else:  # chebyshev_combine reads the particle's own x_{k-1} and Jacobi iterate
+            d["xc"], d["xp"] = d["xp"], max(d["xc"], xi)
+        if next(hooks):
+            d["xp"] = 0
+    d["va"] = max(d["x"], d["xp"], d["v"])  # update_velocity
+    d["om"] = d["rho"] = nbr("xp", "va", "rho_s")  # compute_vorticity (and the density)
+    d["vb"] = nbr("xp", "va", "om", "rho")  # apply_vorticity_confinement
+    d["va"] = nbr("xp", "vb", "rho")  # apply_xsph_viscosity
+    return worst
+
+
+def exchange_schedule(iterations: int, warm_start: bool, chebyshev: bool, layers: int) -> list[bool]:
+    """At which ``after_delta`` calls of a substep x* must be refreshed for a halo ``layers`` h deep: each refresh
+    is skipped when the rest of the substep stays exact without it (the fewest refreshes). ValueError if even a
+    refresh at every one is not enough."""
+    hooks = iterations + (1 if warm_start else 0)
+    schedule = [True] * hooks
+    need = halo_depths(iterations, warm_start, chebyshev, schedule)
+    if need > layers:
+        raise ValueError(f"halo_layers {layers}: a substep needs a halo of at least {need} h")
+    for k in range(hooks):
+        schedule[k] = False
+        if halo_depths(iterations, warm_start, chebyshev, schedule) > layers:
+            schedule[k] = True
+    return schedule
+
+
+# -- the slabs
+
+
+class Slabs:
+    """The cuts along ``axis`` (0, 1, 2): rank r owns [bounds[r-1], bounds[r]) [m], the outer slabs open."""
+
+    def __init__(self, axis: int, bounds: np.ndarray):
+        self.axis = axis
+        self.bounds = np.asarray(bounds, np.float64)
+
+    def owner(self, a: np.ndarray) -> np.ndarray:
+        """The rank owning each coordinate a [m]."""
+        return np.searchsorted(self.bounds, a, side="right")
+
+    def within(self, a: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+        """For each coordinate a [m], the first and the last rank whose slab widened by width [m] on both sides
+        holds it."""
+        first = np.searchsorted(self.bounds + width, a, side="right")
+        last = np.searchsorted(self.bounds - width, a, side="right")
+        return first, last
+
+
+def balanced_bounds(histogram: np.ndarray, lower: float, upper: float, ranks: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cuts [m] that split the particles counted in ``histogram`` (equal bins over [lower, upper] [m]) into
+    ``ranks`` parts of as equal counts as the bins allow, shape [ranks - 1], and those parts' counts, shape
+    [ranks]. The cuts lie on bin edges, so the counts are exact (particles on one lattice plane stay together)."""
+    cum = np.concatenate([[0], np.cumsum(np.asarray(histogram, np.int64))])
+    edges = np.linspace(lower, upper, len(histogram) + 1)
+    at = [int(np.argmin(np.abs(cum - cum[-1] * r / ranks))) for r in range(1, ranks)]
+    at = np.maximum.accumulate(np.array(at, np.int64)) if at else np.zeros(0, np.int64)
+    counts = np.diff(np.concatenate([[0], cum[at], [cum[-1]]]))
+    return edges[at], counts
+
+
+# -- the rank's Model: capacity slots, filled by the simulator
+
+
+class _RankModel(Model):
+    """The scene's Model with ``capacity`` particle slots instead of the scene's particles.
+
+    capacity: an int, or a callable given the whole scene's initial positions [m], shape [N, 3], that returns
+    it (then ``global_particles`` keeps the scene's positions, velocities and material ids). The slots' contents
+    are written by DistributedSimulator; ``multiphase`` is the whole scene's.
+    """
+
+    def __init__(self, scene: Scene, device, capacity, multiphase: bool | None = None):
+        self._capacity = capacity
+        self.global_particles = None
+        super().__init__(scene, device)
+        if multiphase is None:
+            mass = self.particle_mass_of_material()[self.global_particles[2]]
+            multiphase = bool(len(np.unique(mass)) > 1)
+        self.multiphase = multiphase
+        self.particles.multiphase = 1 if multiphase else 0
+
+    def particle_mass_of_material(self) -> np.ndarray:
+        """A particle's mass [kg] for each material, as Model computes it: rho0 V."""
+        density = self.material_density.numpy()
+        return (density * self.lattice.volume).astype(np.float32)
+
+    def _initial_particles(self, scene: Scene):
+        if callable(self._capacity):
+            self.global_particles = super()._initial_particles(scene)
+            self._capacity = int(self._capacity(self.global_particles[0]))
+        c = self._capacity
+        return np.zeros((c, 3), np.float32), np.zeros((c, 3), np.float32), np.zeros(c, np.int32)
+
+
+def _float_bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, np.float32).view(np.int32)
+
+
+class DistributedSimulator(Simulator):
+    """A scene simulated with PBF by every rank of ``comm`` (default MPI.COMM_WORLD), each on its own device.
+
+    Every rank constructs one and calls the same methods in the same order (``step``, ``gather``, ``run`` are
+    collective). device: "cpu" (default), or "cuda" for cuda:<local rank>. halo_layers: the halo depth in h
+    (default HALO_LAYERS; at least 4; 2 iterations + 5 needs one exchange per substep). rebalance_tolerance:
+    the load imbalance [-] beyond which the cuts are moved. capacity_factor: particle slots allocated per
+    particle the rank holds (grown by the same factor when exceeded).
+
+    The Simulator's properties and CFL substeps hold for the whole scene (the largest speed is taken over all
+    ranks). ``positions()``, ``velocities()``, ``densities()`` return the arrays of the last ``gather()``, in
+    particle id order, on rank 0 (None on the others).
+    """
+
+    def __init__(self, scene: Scene | str | Path, device="cpu", *, comm=None, halo_layers: int = HALO_LAYERS,
+                 rebalance_tolerance: float = REBALANCE_TOLERANCE, capacity_factor: float = 1.5):
+        MPI = import_mpi()
+        self.MPI = MPI
+        self.comm = comm if comm is not None else MPI.COMM_WORLD
+        self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
+        node = self.comm.Split_type(MPI.COMM_TYPE_SHARED, key=self.rank)
+        self.local_rank, self.local_size = node.Get_rank(), node.Get_size()
+        node.Free()
+        if not isinstance(scene, Scene):
+            scene = load_scene(scene)
+        if scene.rigids:
+            raise SceneError(f"{scene.source}: rigid: rigid bodies are not supported in a distributed run yet")
+        self.scene = scene
+        name = str(device or "cpu")
+        if name == "cuda":
+            init = resolve_device("cuda")  # noqa: F841 (raises DeviceError without CUDA)
+            name = f"cuda:{self.local_rank % wp.get_cuda_device_count()}"
+        self.device = resolve_device(name)
+        self.params = p = scene.simulation
+        self.halo_layers = int(halo_layers)
+        self.schedule = exchange_schedule(p.iterations, p.warm_start > 0.0, p.chebyshev_rho > 0.0, self.halo_layers)
+        self.rebalance_tolerance = rebalance_tolerance
+        self.capacity_factor = capacity_factor
+        if self.device.is_cpu and not os.environ.get("PBF_WARP_CPU_THREADS"):
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+            self.workers = max(1, cores // self.local_size)  # the node's cores shared out between its ranks
+        else:
+            self.workers = None
+        lo, hi = np.array(scene.domain.lower, np.float64), np.array(scene.domain.upper, np.float64)
+        self.axis = int(np.argmax(hi - lo))
+        self.axis_range = (float(lo[self.axis]), float(hi[self.axis]))
+        self.timings = {"exchange": 0.0, "halo": 0.0, "solve": 0.0, "gather": 0.0}  # [s] on this rank
+        self.rebalances = 0  # times the cuts were moved
+        self.migrations = 0  # particles this rank handed to another owner
+
+        def first_capacity(x):
+            self.global_count = len(x)
+            self.slabs = Slabs(self.axis, balanced_bounds(self._histogram(x[:, self.axis]), *self.axis_range,
+                                                          self.size)[0])
+            mine = self.slabs.owner(x[:, self.axis]) == self.rank
+            halo = self.slabs.within(x[:, self.axis], self._halo_width(0.0))
+            near = (halo[0] <= self.rank) & (self.rank <= halo[1])
+            return self._capacity_for(int(near.sum()) + int(mine.sum()))
+
+        with wp.ScopedDevice(self.device):
+            self.model = _RankModel(scene, self.device, first_capacity)
+            x0, v0, mat0 = self.model.global_particles
+            self.global_material = mat0
+            self._mass_of_material = self.model.particle_mass_of_material()
+            self._build_solver()
+            wp.load_module(guards, device=self.device)
+            wp.load_module(dk, device=self.device)
+            self._nonfinite = wp.zeros(1, dtype=int, device=self.device)
+            self._speed_max = wp.zeros(1, dtype=float, device=self.device)
+        mine = np.nonzero(self.slabs.owner(x0[:, self.axis]) == self.rank)[0]
+        self.owned = len(mine)
+        self.ghosts = 0
+        self._gid = np.zeros(self.model.particle_count, np.int32)
+        self._write_local(x0[mine], v0[mine], np.zeros(len(mine), np.float32), mine.astype(np.int32))
+        self.model.global_particles = None  # the rank keeps only the material of every particle id
+        self.substeps = p.substeps
+        self.substep_history: list[int] = []
+        self.substeps_capped = 0
+        self.max_speed = 0.0
+        self.frame_dt = 1.0 / p.fps
+        self.frame = 0
+        self.use_graph = False
+        self._graphs = {}
+        self._frames_stepped = 0
+        self._gathered = None
+        self._hook = 0
+        self._send_counts = np.zeros(self.size, np.int32)
+        self._recv_counts = np.zeros(self.size, np.int32)
+
+    # -- setup
+    def _histogram(self, a: np.ndarray) -> np.ndarray:
+        return np.histogram(a, bins=HISTOGRAM_BINS, range=self.axis_range)[0].astype(np.int64)
+
+    def _halo_width(self, eps: float) -> float:
+        """The halo [m]: halo_layers h, plus twice the largest predictor displacement eps [m] of the substep."""
+        h = self.scene.particles.h
+        return self.halo_layers * h + 2.0 * eps + 1e-6 * h
+
+    def _capacity_for(self, count: int) -> int:
+        return int(min(self.global_count, max(64, math.ceil(self.capacity_factor * count))))
+
+    def _build_solver(self):
+        """The solver (and State, and buffers) for the model's capacity, the active count set to it first."""
+        m = self.model
+        self.capacity = m.particle_count
+        self.state = m.state()
+        self.solver = SolverPBF(m, self.params, workers=self.workers)
+        self.solver.hooks = self
+        self._identity = wp.array(np.arange(self.capacity, dtype=np.int32), dtype=int, device=self.device)
+        self._send_index = wp.zeros(self.capacity, dtype=int, device=self.device)
+        self._send_x = wp.zeros(self.capacity, dtype=wp.vec3, device=self.device)
+        self._recv_x = wp.zeros(self.capacity, dtype=wp.vec3, device=self.device)
+        pinned = self.device.is_cuda
+        self._host_send = wp.zeros(self.capacity, dtype=wp.vec3, device="cpu", pinned=pinned)
+        self._host_recv = wp.zeros(self.capacity, dtype=wp.vec3, device="cpu", pinned=pinned)
+
+    def _grow(self, count: int):
+        """More particle slots than `count` (a new Model and solver; the caller writes every particle again)."""
+        capacity = self._capacity_for(count)
+        with wp.ScopedDevice(self.device):
+            self.solver.launch.close()
+            self.model = _RankModel(self.scene, self.device, capacity, multiphase=self.model.multiphase)
+            self._build_solver()
+        self._gid = np.zeros(capacity, np.int32)
+
+    def _slot_of(self):
+        """Where each particle's entry is in the solver's scratch arrays (the solver's own map if it has one)."""
+        slot = getattr(self.solver, "slot_of", None)
+        return self._identity if slot is None else slot
+
+    # -- host views of the rank's arrays
+    def _host(self, a: wp.array, n: int) -> np.ndarray:
+        return a.numpy()[:n].copy()
+
+    def _put(self, a: wp.array, values: np.ndarray, index: np.ndarray | None = None):
+        """a[:len(values)] = values, or a[index] = values."""
+        if self.device.is_cpu:
+            view = a.numpy()  # the array's own memory
+            if index is None:
+                view[: len(values)] = values
+            else:
+                view[index] = values
+            return
+        if index is None:
+            a[: len(values)].assign(values)
+        else:
+            full = a.numpy()
+            full[index] = values
+            a.assign(full)
+
+    def _write_local(self, x, v, lam_acc, gid, ghosts: int = 0):
+        """The rank's particles (owned first, then `ghosts` ghosts): positions [m], velocities [m/s], warm-start
+        lambda sums [m^2] and ids; their materials and masses follow from the ids."""
+        n = len(gid)
+        if n > self.capacity:
+            self._grow(n)
+        self.model.particle_count = n
+        self.owned, self.ghosts = n - ghosts, ghosts
+        mat = self.global_material[gid]
+        self._put(self.state.particle_x, x)
+        self._put(self.state.particle_v, v)
+        self._put(self.model.particle_material, mat)
+        self._put(self.model.particle_mass, self._mass_of_material[mat])
+        slot = self._slot_of().numpy()[:n]
+        self._put(self.solver.lam_acc, lam_acc, index=slot)
+        self._gid[:n] = gid
+
+    # -- MPI
+    def _alltoallv(self, send: np.ndarray, counts: np.ndarray, words: int, mpi_type):
+        """Every rank sends counts[d] records (rows of `words` values of send, grouped by destination d in rank
+        order) to rank d; returns the records received, grouped by source, and how many came from each."""
+        counts = np.ascontiguousarray(counts, np.int32)
+        recv_counts = np.zeros(self.size, np.int32)
+        self.comm.Alltoall(counts, recv_counts)
+        recv = np.empty((int(recv_counts.sum()), words), send.dtype)
+        sd = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+        rd = np.concatenate([[0], np.cumsum(recv_counts)[:-1]]).astype(np.int32)
+        self.comm.Alltoallv([np.ascontiguousarray(send), (counts * words, sd * words), mpi_type],
+                            [recv, (recv_counts * words, rd * words), mpi_type])
+        return recv, recv_counts
+
+    def _redistribute(self, dt: float):
+        """Start of a substep: migration to the owners, then the ghosts of every rank's halo."""
+        MPI = self.MPI
+        t0 = time.perf_counter()
+        n = self.owned
+        x = self._host(self.state.particle_x, n)
+        v = self._host(self.state.particle_v, n)
+        slot = self._slot_of().numpy()[:n]
+        lam = self.solver.lam_acc.numpy()[slot].astype(np.float32)
+        gid = self._gid[:n].copy()
+        g = np.array(self.params.gravity, np.float32)
+        eps_local = np.array([float(np.sqrt((((v + g * dt) * dt) ** 2).sum(1).max())) if n else 0.0])
+        eps = np.zeros(1)
+        self.comm.Allreduce(eps_local, eps, op=MPI.MAX)
+        rec = np.empty((n, _RECORD), np.int32)
+        rec[:, 0:3] = _float_bits(x)
+        rec[:, 3:6] = _float_bits(v)
+        rec[:, 6] = _float_bits(lam)
+        rec[:, 7] = gid
+        # (i) migration
+        owner = self.slabs.owner(x[:, self.axis])
+        leave = np.nonzero(owner != self.rank)[0]
+        leave = leave[np.argsort(owner[leave], kind="stable")]
+        self.migrations += len(leave)
+        arrived, _ = self._alltoallv(rec[leave], np.bincount(owner[leave], minlength=self.size), _RECORD, MPI.INT32_T)
+        keep = np.ones(n, bool)
+        keep[leave] = False
+        own = np.concatenate([rec[keep], arrived])
+        # (ii) ghosts
+        a = np.ascontiguousarray(own[:, self.axis]).view(np.float32)
+        first, last = self.slabs.within(a, self._halo_width(float(eps[0])))
+        lists, counts = [], np.zeros(self.size, np.int32)
+        for d in range(int(first.min(initial=self.rank)), int(last.max(initial=self.rank)) + 1):
+            if d != self.rank:
+                sel = np.nonzero((first <= d) & (d <= last))[0]
+                lists.append(sel)
+                counts[d] = len(sel)
+        send_index = np.concatenate(lists).astype(np.int32) if lists else np.zeros(0, np.int32)
+        ghosts, recv_counts = self._alltoallv(own[send_index], counts, _RECORD, MPI.INT32_T)
+        local = np.concatenate([own, ghosts])
+        self._write_local(local[:, 0:3].view(np.float32), local[:, 3:6].view(np.float32),
+                          local[:, 6].view(np.float32), local[:, 7].copy(), ghosts=len(ghosts))
+        self._put(self._send_index, send_index)
+        self._send_counts, self._recv_counts = counts, recv_counts
+        self._hook = 0
+        self.timings["exchange"] += time.perf_counter() - t0
+
+    def after_delta(self, solver: SolverPBF):
+        """SolverPBF's hook after a delta p pass: refresh the ghosts' x* from their owners where the schedule says."""
+        k = self._hook
+        self._hook += 1
+        if not self.schedule[k]:
+            return
+        t0 = time.perf_counter()
+        MPI, d = self.MPI, self.device
+        slot = self._slot_of()
+        ns, nr = int(self._send_counts.sum()), int(self._recv_counts.sum())
+        if ns:
+            wp.launch(dk.gather_vec3, ns, [solver.x_pred, self._send_index, slot], [self._send_x], device=d)
+        if d.is_cuda:
+            wp.copy(self._host_send, self._send_x, count=ns)
+            wp.synchronize_device(d)
+            send, recv = self._host_send.numpy(), self._host_recv.numpy()
+        else:
+            send, recv = self._send_x.numpy(), self._recv_x.numpy()
+        sd = np.concatenate([[0], np.cumsum(self._send_counts)[:-1]]).astype(np.int32)
+        rd = np.concatenate([[0], np.cumsum(self._recv_counts)[:-1]]).astype(np.int32)
+        self.comm.Alltoallv([send, (self._send_counts * 3, sd * 3), MPI.FLOAT],
+                            [recv, (self._recv_counts * 3, rd * 3), MPI.FLOAT])
+        if d.is_cuda:
+            wp.copy(self._recv_x, self._host_recv, count=nr)
+        if nr:
+            wp.launch(dk.scatter_vec3, nr, [self._recv_x, self.owned, slot], [solver.x_pred], device=d)
+        self.timings["halo"] += time.perf_counter() - t0
+
+    # -- stepping
+    @property
+    def particle_count(self) -> int:
+        """Particles in the whole scene."""
+        return self.global_count
+
+    def _simulate_frame(self, substeps: int):
+        dt = self.frame_dt / substeps
+        self._nonfinite.zero_()
+        self._speed_max.zero_()
+        for _ in range(substeps):
+            self._redistribute(dt)
+            t0 = time.perf_counter()
+            self.solver.step(self.state, self.state, dt)
+            if self.params.max_speed is not None:
+                self.solver.launch(guards.clamp_speed, self.owned, [self.params.max_speed], [self.state.particle_v])
+            wp.launch(guards.check_state, self.owned, [self.state.particle_x, self.state.particle_v,
+                                                       self.solver.lam_acc], [self._nonfinite, self._speed_max],
+                      device=self.device)
+            wp.synchronize_device(self.device)
+            self.timings["solve"] += time.perf_counter() - t0
+
+    def step(self):
+        """Advance one frame on every rank (collective); the CFL substeps of the next frame from the largest speed
+        of all ranks, and the cuts moved if the load drifted."""
+        MPI = self.MPI
+        substeps = self.substeps
+        with wp.ScopedDevice(self.device):
+            self._simulate_frame(substeps)
+        self._frames_stepped += 1
+        local = np.array([float(self._nonfinite.numpy()[0]), float(self._speed_max.numpy()[0])])
+        glob = np.zeros(2)
+        self.comm.Allreduce(local, glob, op=MPI.MAX)
+        if glob[0] > 0:
+            raise self._divergence(self.frame + 1, substeps)
+        self.frame += 1
+        self.substep_history.append(substeps)
+        self.max_speed = float(glob[1])
+        self.substeps = self._next_substeps(self.max_speed)
+        self._rebalance()
+
+    def owned_counts(self) -> np.ndarray:
+        """Particles each rank owns, shape [size] (collective)."""
+        return np.array(self.comm.allgather(self.owned), np.int64)
+
+    def _rebalance(self):
+        counts = self.owned_counts()
+        if counts.sum() != self.global_count:
+            raise RuntimeError(f"distributed run: {counts.sum()} particles owned, the scene has {self.global_count}")
+        if counts.max() <= (1.0 + self.rebalance_tolerance) * counts.mean():
+            return  # (every rank computes the same counts, so all take the same branch)
+        x = self.state.particle_x.numpy()[: self.owned]
+        hist = np.zeros(HISTOGRAM_BINS, np.int64)
+        self.comm.Allreduce(self._histogram(x[:, self.axis]), hist, op=self.MPI.SUM)
+        bounds, predicted = balanced_bounds(hist, *self.axis_range, self.size)
+        if predicted.max() < 0.99 * counts.max():  # only for a real gain (a lattice plane is not split)
+            self.slabs = Slabs(self.axis, bounds)
+            self.rebalances += 1
+
+    # -- output
+    def gather(self):
+        """Collect every particle's id, position [m], velocity [m/s] and density [kg/m^3] on rank 0 (collective);
+        there ``positions()`` and the others then return them in id order."""
+        t0 = time.perf_counter()
+        n = self.owned
+        slot = self._slot_of().numpy()[:n]
+        rho = self.solver.density.numpy()[slot].astype(np.float32)
+        mine = np.empty((n, 8), np.int32)
+        mine[:, 0:3] = _float_bits(self._host(self.state.particle_x, n))
+        mine[:, 3:6] = _float_bits(self._host(self.state.particle_v, n))
+        mine[:, 6] = _float_bits(rho)
+        mine[:, 7] = self._gid[:n]
+        counts = np.array(self.comm.gather(n, root=0) or [0], np.int32)
+        if self.rank == 0:
+            allp = np.empty((int(counts.sum()), 8), np.int32)
+            displs = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+            self.comm.Gatherv(mine, [allp, (counts * 8, displs * 8), self.MPI.INT32_T], root=0)
+            order = np.argsort(allp[:, 7], kind="stable")
+            allp = allp[order]
+            self._gathered = {"id": allp[:, 7].copy(), "x": allp[:, 0:3].view(np.float32).copy(),
+                              "v": allp[:, 3:6].view(np.float32).copy(), "rho": allp[:, 6].view(np.float32).copy()}
+        else:
+            self.comm.Gatherv(mine, None, root=0)
+            self._gathered = None
+        self.timings["gather"] += time.perf_counter() - t0
+        return self._gathered
+
+    def positions(self):
+        return None if self._gathered is None else self._gathered["x"].copy()
+
+    def velocities(self):
+        return None if self._gathered is None else self._gathered["v"].copy()
+
+    def densities(self):
+        return None if self._gathered is None else self._gathered["rho"].copy()
+
+    def particle_ids(self):
+        """The ids gathered last (rank 0): 0 .. N-1, each once, if no particle was lost or duplicated."""
+        return None if self._gathered is None else self._gathered["id"].copy()
+
+    def material_ids(self) -> np.ndarray:
+        return self.global_material.copy()
+
+    def body_ids(self) -> np.ndarray:
+        return np.full(self.global_count, -1, np.int32)
+
+    def run(self, frames: int | None = None, output: str | Path | None = None, *, progress: bool = True,
+            stop=None, on_frame=None):
+        """Run `frames` frames on every rank (collective), rank 0 writing the stage at `output` as Simulator.run
+        does. stop: checked on rank 0 after every frame (its answer is sent to all). on_frame: called on every rank
+        after each frame's gather."""
+        import contextlib
+
+        from .progress import progress_bar
+
+        frames = self.params.frames if frames is None else frames
+        root = self.rank == 0
+        exporter = contextlib.nullcontext()
+        if output is not None and root:
+            from .usd_export import UsdExporter
+
+            exporter = UsdExporter(output, fps=self.params.fps)
+        with exporter as usd:
+            self.gather()
+            if usd is not None:
+                usd.write_frame(self)
+            if on_frame is not None:
+                on_frame(self)
+            target = self.frame + frames
+            with progress_bar(frames, enabled=progress and root, desc=self.scene.name) as bar:
+                while self.frame < target:
+                    if self.comm.bcast(bool(root and stop is not None and stop()), root=0):
+                        break
+                    self.step()
+                    self.gather()
+                    if usd is not None:
+                        usd.write_frame(self)
+                    if on_frame is not None:
+                        on_frame(self)
+                    bar.set_postfix_str(f"{self.substep_history[-1]} substeps", refresh=False)
+                    bar.update(1)
+        return self
+
+    def close(self):
+        self.solver.launch.close()
