@@ -55,6 +55,9 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--flatten", action="store_true",
                    help="also write the whole run as one self-contained .usdc (<out>.flat.usdc) at the end")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--distributed", action="store_true",
+                   help="split the scene over the MPI ranks (start with mpirun / mpiexec / srun); "
+                        "rank 0 writes the stage (pbf_warp.distributed)")
     r.add_argument("--preview", nargs="?", const="", default=None, metavar="DIR",
                    help="also render every frame as it is simulated, into DIR (default: next to --out, <stem>_preview)")
     _add_look_arguments(r)
@@ -333,6 +336,8 @@ def _cmd_run(args) -> int:
     settings = _look(args) if args.preview is not None else None  # the look flags, checked before any output
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise BadInput(f"--checkpoint-every {args.checkpoint_every}: must be at least 1")
+    if args.distributed:
+        return _cmd_run_distributed(args)
     with _StopOnSignals() as stop:
         device = resolve_device(args.device)
         data = None
@@ -441,6 +446,89 @@ def _cmd_run(args) -> int:
             flat = flatten(out, flattened_path(out))
             if not args.quiet:
                 print(f"wrote {flat}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _cmd_run_distributed(args) -> int:
+    """``run --distributed``: every rank runs this; rank 0 checks the output, writes the stage and prints."""
+    from .distributed import DistributedError, DistributedSimulator, import_mpi
+    from .scene import SceneError, load_scene
+    from .simulator import DeviceError, DivergenceError
+    from .usd_export import ExportError, flattened_path, frames_dir
+
+    for flag, given in (("--resume", args.resume), ("--checkpoint-every", args.checkpoint_every),
+                        ("--preview", args.preview is not None)):
+        if given:
+            raise BadInput(f"--distributed: {flag} is not supported in a distributed run")
+    if args.device not in ("cpu", "cuda"):
+        raise BadInput(f"--device {args.device}: with --distributed use 'cpu' or 'cuda' (rank k of a node takes "
+                       "cuda:k)")
+    try:
+        comm = import_mpi().COMM_WORLD
+    except DistributedError as e:
+        raise BadInput(str(e)) from None
+    root = comm.Get_rank() == 0
+    try:
+        if args.scene is None:
+            raise BadInput("run: give a SCENE (see 'pbf-warp run --help')")
+        scene = load_scene(args.scene, overrides=_parse_overrides(args.overrides))
+        out = Path(args.out) if args.out else Path("out") / f"{scene.name}.usd"
+        if out.suffix not in (".usd", ".usda", ".usdc"):
+            raise BadInput(f"--out {out}: expected a .usd, .usda or .usdc file")
+        problem = None
+        if root:  # the output is rank 0's; its verdict goes to every rank
+            try:
+                check_output_path(out, args.force, also=(frames_dir(out),) + ((flattened_path(out),) if args.flatten
+                                                                               else ()))
+            except BadInput as e:
+                problem = str(e)
+        problem = comm.bcast(problem, root=0)
+        if problem:
+            raise BadInput(problem)
+        sim = DistributedSimulator(scene, args.device)
+    except (BadInput, SceneError, DeviceError, DistributedError) as e:
+        if not root:  # every rank meets the same error; one line is enough
+            return EXIT_BAD_INPUT
+        raise BadInput(str(e)) from None
+    end = scene.simulation.frames if args.frames is None else args.frames
+    if root and not args.quiet:
+        print(f"{scene.name}: {sim.particle_count} particles on {sim.size} ranks ({args.device}), {end} frames -> {out}",
+              file=sys.stderr)
+    with _StopOnSignals() as stop:
+        try:
+            sim.run(frames=end, output=out, progress=root and not args.quiet, stop=stop)
+        except DivergenceError as e:  # raised on every rank (the flag is reduced over all)
+            if root:
+                print(f"error: {e}", file=sys.stderr)
+            return EXIT_FAILED
+        except ExportError as e:  # rank 0 alone: the others wait in the next exchange, so end them all
+            print(f"error: {out}: writing the stage failed after frame {sim.frame}: {e}", file=sys.stderr, flush=True)
+            comm.Abort(EXIT_FAILED)
+        summary = sim.timing_summary()
+        if root and not args.quiet:
+            h = sim.substep_history
+            if h:
+                print(f"substeps per frame {min(h)}-{max(h)} (mean {sum(h) / len(h):.2f}, CFL {scene.simulation.cfl})",
+                      file=sys.stderr)
+            t = sim.export_timings
+            print(summary + (f"; stage write {t.write:.2f} s in the writer thread" if t else ""), file=sys.stderr)
+        if stop():
+            import signal
+
+            if root:
+                print(f"{signal.Signals(stop.signum).name}: stopped after frame {sim.frame}; every finished frame was "
+                      f"kept in {out}", file=sys.stderr)
+            return stop.exit_code
+        if root:
+            if not args.quiet:
+                print(f"wrote {out} (frames in {frames_dir(out)})", file=sys.stderr)
+            if args.flatten:
+                from .usd_export import flatten
+
+                flat = flatten(out, flattened_path(out))
+                if not args.quiet:
+                    print(f"wrote {flat}", file=sys.stderr)
+    sim.close()
     return EXIT_OK
 
 

@@ -597,6 +597,7 @@ class DistributedSimulator(Simulator):
             from .usd_export import UsdExporter
 
             exporter = UsdExporter(output, fps=self.params.fps)
+        self.export_timings = getattr(exporter, "timings", None)  # rank 0's writer, for the run's summary
         with exporter as usd:
             self.gather()
             if usd is not None:
@@ -617,6 +618,20 @@ class DistributedSimulator(Simulator):
                     bar.set_postfix_str(f"{self.substep_history[-1]} substeps", refresh=False)
                     bar.update(1)
         return self
+
+    def timing_summary(self) -> str:
+        """One line (collective; rank 0's is complete): each phase's largest time over the ranks [s], the particles
+        and ghosts each rank holds, the rebalances and migrations."""
+        keys = ("solve", "exchange", "halo", "gather")
+        worst = np.zeros(len(keys))
+        self.comm.Allreduce(np.array([self.timings[k] for k in keys]), worst, op=self.MPI.MAX)
+        owned, ghosts = self.comm.gather(self.owned, root=0), self.comm.gather(self.ghosts, root=0)
+        migrations = self.comm.allreduce(self.migrations)
+        if self.rank != 0:
+            return ""
+        times = ", ".join(f"{k} {t:.2f} s" for k, t in zip(keys, worst))
+        return (f"{self.size} ranks, axis {'xyz'[self.axis]}: owned {owned}, ghosts {ghosts}; slowest rank: {times}; "
+                f"{self.rebalances} rebalances, {migrations} migrations")
 
     def close(self):
         self.solver.launch.close()

@@ -1,0 +1,196 @@
+"""Distributed runs over MPI (pbf_warp.distributed): 2 and 3 CPU ranks against the single-rank run.
+
+The MPI runs go through mpiexec in subprocesses (tests/mpi_worker.py, and the command line), once per rank
+count for the whole module; the single-rank references run here. They are skipped only where mpi4py cannot be
+imported at all.
+"""
+
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from helpers import DAM_BREAK_FRAMES, EXACT_FRAMES, dam_break_small, dam_break_stats, wide_tank
+from pbf_warp.cli import main
+from pbf_warp.distributed import balanced_bounds, exchange_schedule, halo_depths
+from pbf_warp.simulator import Simulator
+
+HERE = Path(__file__).parent
+HAVE_MPI4PY = importlib.util.find_spec("mpi4py") is not None
+requires_mpi = pytest.mark.skipif(not HAVE_MPI4PY, reason="mpi4py cannot be imported here")
+
+
+def _mpiexec() -> str:
+    """The mpiexec beside this Python (the mpich wheel's), else the first on PATH."""
+    here = Path(sys.executable).parent / "mpiexec"
+    found = str(here) if here.exists() else shutil.which("mpiexec")
+    assert found, "mpi4py is installed but no mpiexec was found (pip install 'pbf-warp[mpi]' brings one)"
+    return found
+
+
+def _env():
+    env = dict(os.environ)
+    env.setdefault("PBF_WARP_CPU_THREADS", "1")
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE), env.get("PYTHONPATH", "")])
+    return env
+
+
+def mpirun(ranks: int, *args, cwd=None, timeout=120):
+    return subprocess.run([_mpiexec(), "-n", str(ranks), sys.executable, *args], capture_output=True, text=True,
+                          env=_env(), cwd=cwd, timeout=timeout)
+
+
+# -- without MPI
+
+
+def test_schedule_depths():
+    """The halo depth a substep needs: 2 iterations + 5 passes read their neighbours, each spoiling one layer h;
+    refreshing x* after every delta p pass brings it down to 4 (the three velocity passes after the last
+    lambda)."""
+    hooks = 4 + 1  # the warm pass and 4 iterations
+    assert halo_depths(4, True, True, [False] * hooks) == 2 * 4 + 5
+    assert halo_depths(6, False, False, [False] * 6) == 2 * 6 + 3
+    assert halo_depths(4, True, True, [True] * hooks) == 4
+    assert exchange_schedule(4, True, True, 13) == [False] * hooks
+    assert exchange_schedule(4, True, True, 4) == [False, True, False, True, True]  # 2 passes of 4 layers between
+    five = exchange_schedule(4, True, True, 5)
+    assert 0 < sum(five) < hooks and halo_depths(4, True, True, five) <= 5
+    with pytest.raises(ValueError, match="at least 4 h"):
+        exchange_schedule(4, True, True, 3)
+
+
+def test_balanced_bounds():
+    """Cuts on bin edges with exact counts; a lattice plane (one bin) is never split."""
+    hist = np.zeros(100, np.int64)
+    hist[[10, 20, 30, 40]] = 50
+    bounds, counts = balanced_bounds(hist, 0.0, 1.0, 2)
+    assert counts.tolist() == [100, 100] and 0.21 <= bounds[0] <= 0.30
+    bounds, counts = balanced_bounds(hist, 0.0, 1.0, 3)
+    assert counts.sum() == 200 and counts.max() == 100 and np.all(np.diff(bounds) >= 0)
+
+
+def test_distributed_without_mpi(monkeypatch, capsys, tmp_path):
+    """--distributed where mpi4py cannot be imported: one line naming what is missing, exit 2."""
+    monkeypatch.setitem(sys.modules, "mpi4py", None)
+    code = main(["run", "dam_break", "--distributed", "--frames", "1", "--out", str(tmp_path / "d.usd")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "mpi4py" in err and "Traceback" not in err
+    assert not (tmp_path / "d.usd").exists()
+
+
+def test_distributed_bad_use(capsys):
+    for argv in (["run", "dam_break", "--distributed", "--device", "cuda:1"],
+                 ["run", "dam_break", "--distributed", "--checkpoint-every", "5"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "--distributed" in err
+
+
+# -- 2 and 3 CPU ranks
+
+
+@pytest.fixture(scope="module")
+def references():
+    """Single-rank runs: the wide tank after EXACT_FRAMES frames, the dam break's statistics frame by frame. They
+    also compile the kernels into Warp's cache before the ranks start (and the distributed module's)."""
+    import warp as wp
+
+    from pbf_warp.kernels import distributed as kernels
+
+    wp.load_module(kernels, device="cpu")
+    sim = Simulator(wide_tank(), "cpu")
+    for _ in range(EXACT_FRAMES):
+        sim.step()
+    scene = dam_break_small()
+    dam = Simulator(scene, "cpu")
+    stats = []
+    for _ in range(DAM_BREAK_FRAMES):
+        dam.step()
+        stats.append(dam_break_stats(dam.positions(), dam.densities(), scene))
+    return {"wide_x": sim.positions(), "stats": np.array(stats), "count": dam.particle_count}
+
+
+@pytest.fixture(scope="module")
+def distributed(tmp_path_factory, references):
+    """tests/mpi_worker.py under mpiexec with 2 and 3 ranks (after the references, which compiled the kernels)."""
+    out = tmp_path_factory.mktemp("mpi")
+    runs = {}
+    for ranks in (2, 3):
+        r = mpirun(ranks, str(HERE / "mpi_worker.py"), str(out))
+        assert r.returncode == 0, r.stderr[-3000:]
+        runs[ranks] = dict(np.load(out / f"dist_{ranks}.npz"))
+    return runs
+
+
+@requires_mpi
+@pytest.mark.parametrize("ranks", [2, 3])
+def test_particle_count_conserved(distributed, references, ranks):
+    """Through every migration and rebalance, the ranks own exactly the scene's particles: the ids gathered each
+    frame are 0 .. N-1, each once, and the owned counts sum to N."""
+    run = distributed[ranks]
+    assert run["migrations"] > 100 and run["rebalances"] >= 1  # particles did cross the borders
+    assert run["ids_ok"].all() and len(run["ids_ok"]) == DAM_BREAK_FRAMES
+    assert np.all(run["owned"].sum(axis=1) == references["count"])
+    assert np.all(run["owned"] > 0)
+
+
+@requires_mpi
+@pytest.mark.parametrize("ranks", [2, 3])
+def test_matches_single_rank_to_rounding(distributed, references, ranks):
+    """Over a frame the distributed run is the single-rank one up to float rounding (the neighbour sums run in
+    another order), on a tank wide enough that each rank holds only part of it; without refreshing the ghosts
+    between passes (a halo too shallow for the substep) the same comparison fails."""
+    run, ref = distributed[ranks], references["wide_x"]
+    assert np.array_equal(run["exact_id"], np.arange(len(ref)))
+    assert np.all(run["exact_ghosts"] < 0.7 * len(ref))  # no rank holds the whole tank
+    exact = np.abs(run["exact_x"] - ref).max()
+    stale = np.abs(run["norefresh_x"] - ref).max()
+    assert exact < 2e-6, exact  # [m]; h = 4 cm
+    assert stale > 5e-6, stale
+
+
+@requires_mpi
+@pytest.mark.parametrize("ranks", [2, 3])
+def test_dam_break_matches_single_rank(distributed, references, ranks):
+    """The dam break (r = 8 mm) up to the far wall: surge front, mean density and density error
+    mean |rho / rho0 - 1| within 1 % of the single-rank run's at every frame."""
+    d, s = distributed[ranks]["stats"], references["stats"]
+    assert d.shape == s.shape
+    assert np.all(np.abs(d[:, 0] / s[:, 0] - 1.0) < 0.01)  # front [m]
+    assert np.all(np.abs(d[:, 1] / s[:, 1] - 1.0) < 0.01)  # mean density / rho0
+    assert np.all(np.abs(d[:, 2] - s[:, 2]) < 0.01)  # density error, within 1 % of rho0
+    assert s[-1, 0] > 2.5 * s[0, 0] * 0.99  # the front did travel (from 0.146 m towards 0.584 m)
+
+
+@requires_mpi
+def test_distributed_stage_opens_like_single_rank(tmp_path, references):
+    """mpiexec -n 2 pbf-warp run dam_break --distributed writes one stage with the single-rank stage's prims,
+    every particle with its id, and positions close to the single-rank run's."""
+    from pxr import Usd, UsdGeom
+
+    args = ["run", "dam_break", "--set", "particles.radius=0.008", "--frames", "3", "--quiet"]
+    r = mpirun(2, "-m", "pbf_warp.cli", *args, "--distributed", "--out", str(tmp_path / "d.usd"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert main([*args, "--out", str(tmp_path / "s.usd")]) == 0
+    dist, single = Usd.Stage.Open(str(tmp_path / "d.usd")), Usd.Stage.Open(str(tmp_path / "s.usd"))
+    paths = lambda st: sorted(str(p.GetPath()) for p in st.Traverse())  # noqa: E731
+    assert paths(dist) == paths(single)
+    assert (dist.GetStartTimeCode(), dist.GetEndTimeCode()) == (single.GetStartTimeCode(), single.GetEndTimeCode())
+    pd, ps = (UsdGeom.Points(st.GetPrimAtPath("/World/Fluid")) for st in (dist, single))
+    n = references["count"]
+    assert np.array_equal(np.asarray(pd.GetIdsAttr().Get()), np.arange(n))
+    for t in (0, 3):
+        xd, xs = (np.asarray(p.GetPointsAttr().Get(t)) for p in (pd, ps))
+        assert xd.shape == (n, 3)
+        assert np.abs(xd - xs).max() < 1e-4  # [m], r = 8 mm
+    names = lambda p: sorted(a.GetName() for a in p.GetPrim().GetAttributes())  # noqa: E731
+    assert names(pd) == names(ps)
+    for name in ("primvars:materialId", "widths", "primvars:displayColor"):
+        assert np.array_equal(np.asarray(pd.GetPrim().GetAttribute(name).Get(3)),
+                              np.asarray(ps.GetPrim().GetAttribute(name).Get(3)))
+    assert len(pd.GetPrim().GetAttribute("primvars:density").Get(3)) == n
