@@ -1,0 +1,86 @@
+"""Weak and strong scaling of a distributed run (pbf_warp.distributed), and the cost of each halo depth.
+
+    mpiexec -n P python benchmarks/distributed_scaling.py --particles N [--weak] [--layers L] [--frames F]
+
+The workload is a resting water layer 10 x 10 particles deep and wide (r = 5 mm) filling a long tank, cut
+along its length: strong scaling keeps N particles in all, --weak gives every rank N. One frame is run first
+(compiling, first allocation), then F frames are timed. Rank 0 prints one line: ranks, particles, the halo depth,
+ms per substep of the whole run (wall, the slowest rank) and, per substep, the slowest rank's time in the solver,
+in the start-of-substep exchange (migration and ghosts), in the refreshes of the ghosts' x* and in the gather
+of the frame; and the ghosts per rank. --single runs the single-rank Simulator instead (P = 1), as the baseline.
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+from pbf_warp.scene import scene_from_dict
+
+RADIUS = 0.005
+
+
+def layer_scene(particles: int):
+    s = 2 * RADIUS
+    nx = max(1, round(particles / 100))
+    raw = {
+        "name": "layer",
+        "simulation": {"fps": 60, "substeps": 4, "iterations": 4},
+        "domain": {"lower": [0.0, 0.0, 0.0], "upper": [nx * s, 20 * s, 10 * s]},
+        "particles": {"radius": RADIUS},
+        "fluid": [{"material": "water", "lower": [0.0, 0.0, 0.0], "upper": [nx * s, 10 * s, 10 * s]}],
+    }
+    return scene_from_dict(raw, "layer")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--particles", type=int, default=32000)
+    ap.add_argument("--weak", action="store_true", help="N particles per rank instead of in all")
+    ap.add_argument("--layers", type=int, default=None, help="halo depth in h (default: the library's)")
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--single", action="store_true", help="the single-rank Simulator (no MPI)")
+    a = ap.parse_args()
+    if a.single:
+        from pbf_warp.simulator import Simulator
+
+        sim = Simulator(layer_scene(a.particles), "cpu")
+        sim.step()
+        t = time.perf_counter()
+        for _ in range(a.frames):
+            sim.step()
+        wall = time.perf_counter() - t
+        sub = sum(sim.substep_history[1:])
+        print(f"single-rank Simulator: {sim.particle_count} particles, {1e3 * wall / sub:.1f} ms/substep")
+        return
+    from mpi4py import MPI
+
+    from pbf_warp.distributed import HALO_LAYERS, DistributedSimulator
+
+    size = MPI.COMM_WORLD.Get_size()
+    n = a.particles * (size if a.weak else 1)
+    layers = a.layers or HALO_LAYERS
+    sim = DistributedSimulator(layer_scene(n), "cpu", halo_layers=layers)
+    sim.step()
+    sim.gather()
+    sim.timings = dict.fromkeys(sim.timings, 0.0)
+    sim.comm.Barrier()
+    t = time.perf_counter()
+    for _ in range(a.frames):
+        sim.step()
+        sim.gather()
+    sim.comm.Barrier()
+    wall = time.perf_counter() - t
+    sub = sum(sim.substep_history[1:])
+    keys = ("solve", "exchange", "halo", "gather")
+    worst = np.zeros(len(keys))
+    sim.comm.Allreduce(np.array([sim.timings[k] for k in keys]), worst, op=MPI.MAX)
+    ghosts = sim.comm.gather(sim.ghosts, root=0)
+    if sim.rank == 0:
+        parts = ", ".join(f"{k} {1e3 * v / sub:.1f}" for k, v in zip(keys, worst))
+        print(f"{size} ranks, {sim.particle_count} particles, halo {layers} h ({sum(sim.schedule)} refreshes): "
+              f"{1e3 * wall / sub:.1f} ms/substep; slowest rank per substep [ms]: {parts}; ghosts {ghosts}")
+
+
+if __name__ == "__main__":
+    main()
