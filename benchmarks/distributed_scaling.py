@@ -5,9 +5,10 @@
 The workload is a resting water layer 10 x 10 particles deep and wide (r = 5 mm) filling a long tank, cut
 along its length: strong scaling keeps N particles in all, --weak gives every rank N. One frame is run first
 (compiling, first allocation), then F frames are timed. Rank 0 prints one line: ranks, particles, the halo depth,
-ms per substep of the whole run (wall, the slowest rank) and, per substep, the slowest rank's time in the solver,
-in the start-of-substep exchange (migration and ghosts), in the refreshes of the ghosts' x* and in the gather
-of the frame; and the ghosts per rank. --single runs the single-rank Simulator instead (P = 1), as the baseline.
+ms per substep of the whole run (wall, the slowest rank) and, per substep, the slowest rank's time in the solver
+(without the refreshes), in the start-of-substep exchange (migration and ghosts), in the refreshes of the ghosts'
+x* (waiting for the other ranks included) and in the gather of the frame; the ghosts per rank; and what one
+refresh costs alone (100 of them after the run, the ranks starting together). --single runs the single-rank Simulator instead (P = 1), as the baseline.
 """
 
 import argparse
@@ -76,10 +77,21 @@ def main():
     worst = np.zeros(len(keys))
     sim.comm.Allreduce(np.array([sim.timings[k] for k in keys]), worst, op=MPI.MAX)
     ghosts = sim.comm.gather(sim.ghosts, root=0)
+    # one refresh of the ghosts' x* alone, the ranks starting together: what a refresh costs without the waits
+    refresh = float("nan")
+    if True in sim.schedule:
+        k = sim.schedule.index(True)
+        sim.comm.Barrier()
+        t = time.perf_counter()
+        for _ in range(100):
+            sim._hook = k
+            sim.after_delta(sim.solver)
+        refresh = (time.perf_counter() - t) / 100
     if sim.rank == 0:
         parts = ", ".join(f"{k} {1e3 * v / sub:.1f}" for k, v in zip(keys, worst))
-        print(f"{size} ranks, {sim.particle_count} particles, halo {layers} h ({sum(sim.schedule)} refreshes): "
-              f"{1e3 * wall / sub:.1f} ms/substep; slowest rank per substep [ms]: {parts}; ghosts {ghosts}")
+        print(f"{size} ranks, {sim.particle_count} particles, halo {layers} h ({sum(sim.schedule)} refreshes, "
+              f"{1e3 * refresh:.3f} ms each alone): {1e3 * wall / sub:.1f} ms/substep; slowest rank per substep [ms]: "
+              f"{parts}; ghosts {ghosts}")
 
 
 if __name__ == "__main__":

@@ -224,7 +224,8 @@ class DistributedSimulator(Simulator):
 
     Every rank constructs one and calls the same methods in the same order (``step``, ``gather``, ``run`` are
     collective). device: "cpu" (default), or "cuda" for cuda:<local rank>. halo_layers: the halo depth in h
-    (default HALO_LAYERS; at least 4; 2 iterations + 5 needs one exchange per substep). rebalance_tolerance:
+    (default HALO_LAYERS; at least 4; from 2 iterations + 5 on, the ghosts are not refreshed inside a substep,
+    see :func:`exchange_schedule`). rebalance_tolerance:
     the load imbalance [-] beyond which the cuts are moved. capacity_factor: particle slots allocated per
     particle the rank holds (grown by the same factor when exceeded).
 
@@ -249,7 +250,7 @@ class DistributedSimulator(Simulator):
         self.scene = scene
         name = str(device or "cpu")
         if name == "cuda":
-            init = resolve_device("cuda")  # noqa: F841 (raises DeviceError without CUDA)
+            resolve_device("cuda")  # DeviceError without CUDA
             name = f"cuda:{self.local_rank % wp.get_cuda_device_count()}"
         self.device = resolve_device(name)
         self.params = p = scene.simulation
@@ -265,7 +266,9 @@ class DistributedSimulator(Simulator):
         lo, hi = np.array(scene.domain.lower, np.float64), np.array(scene.domain.upper, np.float64)
         self.axis = int(np.argmax(hi - lo))
         self.axis_range = (float(lo[self.axis]), float(hi[self.axis]))
-        self.timings = {"exchange": 0.0, "halo": 0.0, "solve": 0.0, "gather": 0.0}  # [s] on this rank
+        # [s] on this rank: the solver without the refreshes, the start-of-substep exchange, the refreshes of the
+        # ghosts' x* (waits for the other ranks included), the gathers on rank 0
+        self.timings = {"exchange": 0.0, "halo": 0.0, "solve": 0.0, "gather": 0.0}
         self.rebalances = 0  # times the cuts were moved
         self.migrations = 0  # particles this rank handed to another owner
 
@@ -273,10 +276,9 @@ class DistributedSimulator(Simulator):
             self.global_count = len(x)
             self.slabs = Slabs(self.axis, balanced_bounds(self._histogram(x[:, self.axis]), *self.axis_range,
                                                           self.size)[0])
-            mine = self.slabs.owner(x[:, self.axis]) == self.rank
             halo = self.slabs.within(x[:, self.axis], self._halo_width(0.0))
-            near = (halo[0] <= self.rank) & (self.rank <= halo[1])
-            return self._capacity_for(int(near.sum()) + int(mine.sum()))
+            held = (halo[0] <= self.rank) & (self.rank <= halo[1])  # owned, or ghosts here
+            return self._capacity_for(int(held.sum()))
 
         with wp.ScopedDevice(self.device):
             self.model = _RankModel(scene, self.device, first_capacity)
@@ -487,15 +489,19 @@ class DistributedSimulator(Simulator):
         self._speed_max.zero_()
         for _ in range(substeps):
             self._redistribute(dt)
-            t0 = time.perf_counter()
-            self.solver.step(self.state, self.state, dt)
+            t0, halo0 = time.perf_counter(), self.timings["halo"]
+            if self.model.particle_count:
+                self.solver.step(self.state, self.state, dt)
+            else:  # nothing here, but the other ranks' refreshes are collective
+                for _ in self.schedule:
+                    self.after_delta(self.solver)
             if self.params.max_speed is not None:
                 self.solver.launch(guards.clamp_speed, self.owned, [self.params.max_speed], [self.state.particle_v])
             wp.launch(guards.check_state, self.owned, [self.state.particle_x, self.state.particle_v,
                                                        self.solver.lam_acc], [self._nonfinite, self._speed_max],
                       device=self.device)
             wp.synchronize_device(self.device)
-            self.timings["solve"] += time.perf_counter() - t0
+            self.timings["solve"] += time.perf_counter() - t0 - (self.timings["halo"] - halo0)  # the refreshes apart
 
     def step(self):
         """Advance one frame on every rank (collective); the CFL substeps of the next frame from the largest speed
