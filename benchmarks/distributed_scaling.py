@@ -6,7 +6,8 @@ The workload is a resting water layer 10 x 10 particles deep and wide (r = 5 mm)
 along its length: strong scaling keeps N particles in all, --weak gives every rank N. One frame is run first
 (compiling, first allocation), then F frames are timed. Rank 0 prints one line: ranks, particles, the halo depth,
 ms per substep of the whole run (wall, the slowest rank) and, per substep, the slowest rank's time in the solver
-(without the refreshes), in the start-of-substep exchange (migration and ghosts), in the refreshes of the ghosts'
+(without the refreshes; solve_cpu: its CPU time, with one worker thread not lengthened by other processes), in
+the start-of-substep exchange (migration and ghosts), in the refreshes of the ghosts'
 x* (waiting for the other ranks included) and in the gather of the frame; the ghosts per rank; and what one
 refresh costs alone (100 of them after the run, the ranks starting together). --single runs the single-rank Simulator instead (P = 1), as the baseline.
 """
@@ -47,12 +48,13 @@ def main():
 
         sim = Simulator(layer_scene(a.particles), "cpu")
         sim.step()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         for _ in range(a.frames):
             sim.step()
-        wall = time.perf_counter() - t
+        wall, cpu = time.perf_counter() - t, time.thread_time() - c
         sub = sum(sim.substep_history[1:])
-        print(f"single-rank Simulator: {sim.particle_count} particles, {1e3 * wall / sub:.1f} ms/substep")
+        print(f"single-rank Simulator: {sim.particle_count} particles, {1e3 * wall / sub:.1f} ms/substep "
+              f"(CPU time of the calling thread {1e3 * cpu / sub:.1f} ms)")
         return
     from mpi4py import MPI
 
@@ -73,7 +75,7 @@ def main():
     sim.comm.Barrier()
     wall = time.perf_counter() - t
     sub = sum(sim.substep_history[1:])
-    keys = ("solve", "exchange", "halo", "gather")
+    keys = ("solve", "exchange", "halo", "gather", "solve_cpu")
     worst = np.zeros(len(keys))
     sim.comm.Allreduce(np.array([sim.timings[k] for k in keys]), worst, op=MPI.MAX)
     ghosts = sim.comm.gather(sim.ghosts, root=0)

@@ -267,8 +267,10 @@ class DistributedSimulator(Simulator):
         self.axis = int(np.argmax(hi - lo))
         self.axis_range = (float(lo[self.axis]), float(hi[self.axis]))
         # [s] on this rank: the solver without the refreshes, the start-of-substep exchange, the refreshes of the
-        # ghosts' x* (waits for the other ranks included), the gathers on rank 0
-        self.timings = {"exchange": 0.0, "halo": 0.0, "solve": 0.0, "gather": 0.0}
+        # ghosts' x* (waits for the other ranks included), the gathers on rank 0; and the CPU time of the calling
+        # thread in the solver and in the refreshes (the whole solver's with one CPU worker thread; unlike the
+        # wall times, not lengthened by other processes taking the core)
+        self.timings = dict.fromkeys(("exchange", "halo", "solve", "gather", "solve_cpu", "halo_cpu"), 0.0)
         self.rebalances = 0  # times the cuts were moved
         self.migrations = 0  # particles this rank handed to another owner
 
@@ -351,6 +353,12 @@ class DistributedSimulator(Simulator):
         slot = getattr(self.solver, "slot_of", None)
         return self._identity if slot is None else slot
 
+    def _carried_index(self, n: int) -> np.ndarray:
+        """Where particles 0 .. n-1 are in the scratch arrays read between substeps (the warm-start lambda sum
+        lam_acc and the density): the same map as within a substep. The one place to change if a solver keeps
+        those in particle order between substeps while its other scratch is in slot order."""
+        return self._slot_of().numpy()[:n]
+
     # -- host views of the rank's arrays
     def _host(self, a: wp.array, n: int) -> np.ndarray:
         return a.numpy()[:n].copy()
@@ -384,8 +392,7 @@ class DistributedSimulator(Simulator):
         self._put(self.state.particle_v, v)
         self._put(self.model.particle_material, mat)
         self._put(self.model.particle_mass, self._mass_of_material[mat])
-        slot = self._slot_of().numpy()[:n]
-        self._put(self.solver.lam_acc, lam_acc, index=slot)
+        self._put(self.solver.lam_acc, lam_acc, index=self._carried_index(n))
         self._gid[:n] = gid
 
     # -- MPI
@@ -409,8 +416,7 @@ class DistributedSimulator(Simulator):
         n = self.owned
         x = self._host(self.state.particle_x, n)
         v = self._host(self.state.particle_v, n)
-        slot = self._slot_of().numpy()[:n]
-        lam = self.solver.lam_acc.numpy()[slot].astype(np.float32)
+        lam = self.solver.lam_acc.numpy()[self._carried_index(n)].astype(np.float32)
         gid = self._gid[:n].copy()
         g = np.array(self.params.gravity, np.float32)
         eps_local = np.array([float(np.sqrt((((v + g * dt) * dt) ** 2).sum(1).max())) if n else 0.0])
@@ -455,7 +461,7 @@ class DistributedSimulator(Simulator):
         self._hook += 1
         if not self.schedule[k]:
             return
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         MPI, d = self.MPI, self.device
         slot = self._slot_of()
         ns, nr = int(self._send_counts.sum()), int(self._recv_counts.sum())
@@ -476,6 +482,7 @@ class DistributedSimulator(Simulator):
         if nr:
             wp.launch(dk.scatter_vec3, nr, [self._recv_x, self.owned, slot], [solver.x_pred], device=d)
         self.timings["halo"] += time.perf_counter() - t0
+        self.timings["halo_cpu"] += time.thread_time() - c0
 
     # -- stepping
     @property
@@ -489,7 +496,7 @@ class DistributedSimulator(Simulator):
         self._speed_max.zero_()
         for _ in range(substeps):
             self._redistribute(dt)
-            t0, halo0 = time.perf_counter(), self.timings["halo"]
+            t0, c0, halo0, hcpu0 = time.perf_counter(), time.thread_time(), self.timings["halo"], self.timings["halo_cpu"]
             if self.model.particle_count:
                 self.solver.step(self.state, self.state, dt)
             else:  # nothing here, but the other ranks' refreshes are collective
@@ -502,6 +509,7 @@ class DistributedSimulator(Simulator):
                       device=self.device)
             wp.synchronize_device(self.device)
             self.timings["solve"] += time.perf_counter() - t0 - (self.timings["halo"] - halo0)  # the refreshes apart
+            self.timings["solve_cpu"] += time.thread_time() - c0 - (self.timings["halo_cpu"] - hcpu0)
 
     def step(self):
         """Advance one frame on every rank (collective); the CFL substeps of the next frame from the largest speed
@@ -546,8 +554,7 @@ class DistributedSimulator(Simulator):
         there ``positions()`` and the others then return them in id order."""
         t0 = time.perf_counter()
         n = self.owned
-        slot = self._slot_of().numpy()[:n]
-        rho = self.solver.density.numpy()[slot].astype(np.float32)
+        rho = self.solver.density.numpy()[self._carried_index(n)].astype(np.float32)
         mine = np.empty((n, 8), np.int32)
         mine[:, 0:3] = _float_bits(self._host(self.state.particle_x, n))
         mine[:, 3:6] = _float_bits(self._host(self.state.particle_v, n))
