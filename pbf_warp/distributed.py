@@ -273,6 +273,7 @@ class DistributedSimulator(Simulator):
         self.timings = dict.fromkeys(("exchange", "halo", "solve", "gather", "solve_cpu", "halo_cpu"), 0.0)
         self.rebalances = 0  # times the cuts were moved
         self.migrations = 0  # particles this rank handed to another owner
+        self.grown = 0  # times this rank needed more particle slots
 
         def first_capacity(x):
             self.global_count = len(x)
@@ -342,6 +343,7 @@ class DistributedSimulator(Simulator):
     def _grow(self, count: int):
         """More particle slots than `count` (a new Model and solver; the caller writes every particle again)."""
         capacity = self._capacity_for(count)
+        self.grown += 1
         with wp.ScopedDevice(self.device):
             self.solver.launch.close()
             self.model = _RankModel(self.scene, self.device, capacity, multiphase=self.model.multiphase)

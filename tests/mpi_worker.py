@@ -18,7 +18,7 @@ from pbf_warp.distributed import DistributedSimulator
 def main(out: Path):
     res = {}
     for name, refresh in (("exact", True), ("norefresh", False)):
-        sim = DistributedSimulator(wide_tank(), "cpu")
+        sim = DistributedSimulator(wide_tank(), "cpu", capacity_factor=1.0)  # no spare slots: the arrays grow
         if not refresh:
             sim.schedule = [False] * len(sim.schedule)
         for _ in range(EXACT_FRAMES):
@@ -27,6 +27,7 @@ def main(out: Path):
         if sim.rank == 0:
             res[f"{name}_x"], res[f"{name}_id"] = g["x"], g["id"]
         res[f"{name}_ghosts"] = np.array(sim.comm.gather(sim.ghosts, root=0) or [])
+        res[f"{name}_grown"] = sim.comm.allreduce(sim.grown)
         sim.close()
     scene = dam_break_small()
     sim = DistributedSimulator(scene, "cpu")

@@ -137,6 +137,9 @@ def test_particle_count_conserved(distributed, references, ranks):
     assert run["ids_ok"].all() and len(run["ids_ok"]) == DAM_BREAK_FRAMES
     assert np.all(run["owned"].sum(axis=1) == references["count"])
     assert np.all(run["owned"] > 0)
+    # rebalanced as the column spreads (left alone, the first cut at 0.07 m would end with one rank owning almost all)
+    imbalance = run["owned"].max(axis=1) / run["owned"].mean(axis=1)
+    assert np.median(imbalance) < 1.2, imbalance
 
 
 @requires_mpi
@@ -144,10 +147,12 @@ def test_particle_count_conserved(distributed, references, ranks):
 def test_matches_single_rank_to_rounding(distributed, references, ranks):
     """Over a frame the distributed run is the single-rank one up to float rounding (the neighbour sums run in
     another order), on a tank wide enough that each rank holds only part of it; without refreshing the ghosts
-    between passes (a halo too shallow for the substep) the same comparison fails."""
+    between passes (a halo too shallow for the substep) the same comparison fails. The ranks start without spare
+    particle slots, so their arrays are reallocated on the way."""
     run, ref = distributed[ranks], references["wide_x"]
     assert np.array_equal(run["exact_id"], np.arange(len(ref)))
     assert np.all(run["exact_ghosts"] < 0.7 * len(ref))  # no rank holds the whole tank
+    assert run["exact_grown"] > 0  # and the ranks' arrays grew on the way (no spare slots to start with)
     exact = np.abs(run["exact_x"] - ref).max()
     stale = np.abs(run["norefresh_x"] - ref).max()
     assert exact < 2e-6, exact  # [m]; h = 4 cm
