@@ -333,12 +333,15 @@ class DistributedSimulator(Simulator):
         self.solver = SolverPBF(m, self.params, workers=self.workers)
         self.solver.hooks = self
         self._identity = wp.array(np.arange(self.capacity, dtype=np.int32), dtype=int, device=self.device)
-        self._send_index = wp.zeros(self.capacity, dtype=int, device=self.device)
-        self._send_x = wp.zeros(self.capacity, dtype=wp.vec3, device=self.device)
         self._recv_x = wp.zeros(self.capacity, dtype=wp.vec3, device=self.device)
-        pinned = self.device.is_cuda
-        self._host_send = wp.zeros(self.capacity, dtype=wp.vec3, device="cpu", pinned=pinned)
-        self._host_recv = wp.zeros(self.capacity, dtype=wp.vec3, device="cpu", pinned=pinned)
+        self._host_recv = wp.zeros(self.capacity, dtype=wp.vec3, device="cpu", pinned=self.device.is_cuda)
+        self._send_buffers(self.capacity)
+
+    def _send_buffers(self, count: int):
+        """Room for `count` ghosts lent to other ranks (a particle near several thin slabs is lent to each)."""
+        self._send_index = wp.zeros(count, dtype=int, device=self.device)
+        self._send_x = wp.zeros(count, dtype=wp.vec3, device=self.device)
+        self._host_send = wp.zeros(count, dtype=wp.vec3, device="cpu", pinned=self.device.is_cuda)
 
     def _grow(self, count: int):
         """More particle slots than `count` (a new Model and solver; the caller writes every particle again)."""
@@ -452,6 +455,8 @@ class DistributedSimulator(Simulator):
         local = np.concatenate([own, ghosts])
         self._write_local(local[:, 0:3].view(np.float32), local[:, 3:6].view(np.float32),
                           local[:, 6].view(np.float32), local[:, 7].copy(), ghosts=len(ghosts))
+        if len(send_index) > self._send_index.shape[0]:
+            self._send_buffers(int(math.ceil(self.capacity_factor * len(send_index))))
         self._put(self._send_index, send_index)
         self._send_counts, self._recv_counts = counts, recv_counts
         self._hook = 0
