@@ -54,6 +54,13 @@ def wide_tank():
                       fluid=[{"material": "water", "lower": [0.0, 0.0, 0.0], "upper": [0.6, 0.12, 0.08]}])
 
 
+def oil_water_small():
+    """The bundled oil_water scene at r = 8 mm (900 particles of two densities: the multiphase solve)."""
+    from pbf_warp.scene import load_scene
+
+    return load_scene("oil_water", overrides={"particles.radius": 0.008})
+
+
 def dam_break_small():
     """The bundled dam break at r = 8 mm (1458 particles)."""
     from pbf_warp.scene import load_scene

@@ -3,7 +3,8 @@
     mpiexec -n P python tests/mpi_worker.py OUT_DIR
 
 writes OUT_DIR/dist_<P>.npz: the wide tank after EXACT_FRAMES frames (default schedule, and with no refresh of
-the ghosts inside a substep), and the dam break's statistics and particle-id checks frame by frame.
+the ghosts inside a substep), oil and water after EXACT_FRAMES frames, and the dam break's statistics and
+particle-id checks frame by frame.
 """
 
 import sys
@@ -11,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from helpers import DAM_BREAK_FRAMES, EXACT_FRAMES, dam_break_small, dam_break_stats, wide_tank
+from helpers import DAM_BREAK_FRAMES, EXACT_FRAMES, dam_break_small, dam_break_stats, oil_water_small, wide_tank
 from pbf_warp.distributed import DistributedSimulator
 
 
@@ -29,6 +30,13 @@ def main(out: Path):
         res[f"{name}_ghosts"] = np.array(sim.comm.gather(sim.ghosts, root=0) or [])
         res[f"{name}_grown"] = sim.comm.allreduce(sim.grown)
         sim.close()
+    sim = DistributedSimulator(oil_water_small(), "cpu")
+    for _ in range(EXACT_FRAMES):
+        sim.step()
+    g = sim.gather()
+    if sim.rank == 0:
+        res["oil_x"], res["oil_id"] = g["x"], g["id"]
+    sim.close()
     scene = dam_break_small()
     sim = DistributedSimulator(scene, "cpu")
     stats, ids_ok, owned = [], [], []

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import DAM_BREAK_FRAMES, EXACT_FRAMES, dam_break_small, dam_break_stats, wide_tank
+from helpers import DAM_BREAK_FRAMES, EXACT_FRAMES, dam_break_small, dam_break_stats, oil_water_small, wide_tank
 from pbf_warp.cli import main
 from pbf_warp.distributed import balanced_bounds, exchange_schedule, halo_depths
 from pbf_warp.simulator import Simulator
@@ -106,13 +106,16 @@ def references():
     sim = Simulator(wide_tank(), "cpu")
     for _ in range(EXACT_FRAMES):
         sim.step()
+    oil = Simulator(oil_water_small(), "cpu")
+    for _ in range(EXACT_FRAMES):
+        oil.step()
     scene = dam_break_small()
     dam = Simulator(scene, "cpu")
     stats = []
     for _ in range(DAM_BREAK_FRAMES):
         dam.step()
         stats.append(dam_break_stats(dam.positions(), dam.densities(), scene))
-    return {"wide_x": sim.positions(), "stats": np.array(stats), "count": dam.particle_count}
+    return {"wide_x": sim.positions(), "oil_x": oil.positions(), "stats": np.array(stats), "count": dam.particle_count}
 
 
 @pytest.fixture(scope="module")
@@ -157,6 +160,16 @@ def test_matches_single_rank_to_rounding(distributed, references, ranks):
     stale = np.abs(run["norefresh_x"] - ref).max()
     assert exact < 2e-6, exact  # [m]; h = 4 cm
     assert stale > 5e-6, stale
+
+
+@requires_mpi
+@pytest.mark.parametrize("ranks", [2, 3])
+def test_two_densities_match_single_rank(distributed, references, ranks):
+    """Oil and water (the multiphase solve, per-particle masses carried by migration) over a frame: the single-rank
+    run up to float rounding."""
+    run, ref = distributed[ranks], references["oil_x"]
+    assert np.array_equal(run["oil_id"], np.arange(len(ref)))
+    assert np.abs(run["oil_x"] - ref).max() < 2e-6  # [m]; h = 3.2 cm
 
 
 @requires_mpi
