@@ -5,8 +5,11 @@
 #
 # Conventions: x_pred is the predicted position x*. Neighbours are found once per substep on x*
 # (build_neighbors, a wp.HashGrid query with cell size h) and kept as lists that every later pass reads.
-# Threads run in the hash grid's cell order: slot s = wp.tid() + offset handles particle
-# wp.hash_grid_point_id(grid, s), and the lists are stored by slot. `offset` lets a launch be split into
+# Particle data is sorted by grid cell every substep: after the hash grid is built on x*, sort_by_cell gathers
+# every per-particle array into the grid's cell order (slot s holds particle wp.hash_grid_point_id(grid, s), and
+# slot_of maps a particle back to its slot), the neighbour lists hold slots, and every pass of the substep reads
+# and writes slot-ordered arrays, so that the particles a group of threads visits, and their neighbours, lie
+# together in memory; commit scatters the results back to particle order. `offset` lets a launch be split into
 # ranges (pbf_warp.launch). Particle volume V_j = m_j / rho_j weights the velocity-field estimates
 # (vorticity, XSPH), so that their coefficients keep their meaning when the resolution changes.
 #
@@ -84,6 +87,15 @@ def neighbor_count(nb: Neighbors, s: int):
     return wp.min(nb.count[s], nb.index.shape[1])
 
 
+@wp.func
+def neighbor_mass(p: Particles, j: int, mi: float):
+    """m_j of a neighbour; where every particle has the same mass (p.multiphase == 0) it is m_i, and the gather
+    is skipped."""
+    if p.multiphase == 0:
+        return mi
+    return p.mass[j]
+
+
 @wp.kernel
 def predict_positions(
     x: wp.array(dtype=wp.vec3),
@@ -101,27 +113,67 @@ def predict_positions(
 
 
 @wp.kernel
+def sort_by_cell(
+    grid: wp.uint64,
+    x_grid: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    lam_acc: wp.array(dtype=float),
+    mass: wp.array(dtype=float),
+    material: wp.array(dtype=int),
+    body: wp.array(dtype=int),
+    offset: int,
+    # outputs, in slot order (slot_of in particle order)
+    slot_of: wp.array(dtype=int),
+    x_pred_s: wp.array(dtype=wp.vec3),
+    x_s: wp.array(dtype=wp.vec3),
+    v_s: wp.array(dtype=wp.vec3),
+    lam_acc_s: wp.array(dtype=float),
+    mass_s: wp.array(dtype=float),
+    material_s: wp.array(dtype=int),
+    body_s: wp.array(dtype=int),
+):
+    """Gather the per-particle data into the hash grid's cell order (slot s holds particle point_id(s)).
+
+    x_grid is x*, on which the grid was built; x and v are the positions and velocities at the start of the
+    substep, lam_acc the last substep's summed lambda, mass / material / body the particle's constants.
+    """
+    s = wp.tid() + offset
+    i = wp.hash_grid_point_id(grid, s)
+    slot_of[i] = s
+    x_pred_s[s] = x_grid[i]
+    x_s[s] = x[i]
+    v_s[s] = v[i]
+    lam_acc_s[s] = lam_acc[i]
+    mass_s[s] = mass[i]
+    material_s[s] = material[i]
+    body_s[s] = body[i]
+
+
+@wp.kernel
 def build_neighbors(
     grid: wp.uint64,
-    x_pred: wp.array(dtype=wp.vec3),
+    x_grid: wp.array(dtype=wp.vec3),
+    slot_of: wp.array(dtype=int),
     c: SolverConstants,
     offset: int,
     # outputs
     count: wp.array(dtype=int),
     index: wp.array2d(dtype=int),
 ):
-    """Algorithm 1, line 6: the particles within h of x*_i, from the hash grid, stored by slot."""
+    """Algorithm 1, line 6: the particles within h of x*_i, from the hash grid on x_grid (x* in particle order),
+    stored by slot as slots."""
     s = wp.tid() + offset
     i = wp.hash_grid_point_id(grid, s)
-    xi = x_pred[i]
+    xi = x_grid[i]
     capacity = index.shape[1]
     n = int(0)
     for j in wp.hash_grid_query(grid, xi, c.h):
         if j != i:
-            d = xi - x_pred[j]
+            d = xi - x_grid[j]
             if wp.dot(d, d) < c.h2:
                 if n < capacity:
-                    index[s, n] = j
+                    index[s, n] = slot_of[j]
                 n += 1
     count[s] = n
 
@@ -151,20 +203,19 @@ def compute_lambda(
     holds the warm-start lambda (warm_start_lambda), which the sum starts from. It is what the next substep's
     warm start reads.
     """
-    s = wp.tid() + offset
-    i = wp.hash_grid_point_id(nb.grid, s)
+    i = wp.tid() + offset
     xi = x_pred[i]
     rho0 = p.rest_density[p.material[i]]
     mi = p.mass[i]
     rho = mi * c.poly6_zero
     grad_i = wp.vec3(0.0)
     sum_grad2 = float(0.0)
-    for k in range(neighbor_count(nb, s)):
-        j = nb.index[s, k]
+    for k in range(neighbor_count(nb, i)):
+        j = nb.index[i, k]
         d = xi - x_pred[j]
         r2 = wp.dot(d, d)
         if r2 < c.h2:
-            mj = p.mass[j]
+            mj = neighbor_mass(p, j, mi)
             if mj == mi:
                 rho += mj * poly6(r2, c.h2, c.poly6_coef)
                 g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef) * (mj / rho0)
@@ -217,8 +268,7 @@ def compute_delta_and_collide(
     bodies closer than 2r are also pushed apart, in proportion to the other's mass (a contact constraint,
     Macklin et al. 2014, Sec. 5.1), so that bodies collide with each other as well as through the density.
     """
-    s = wp.tid() + offset
-    i = wp.hash_grid_point_id(nb.grid, s)
+    i = wp.tid() + offset
     xi = x_pred[i]
     lam_i = lam[i]
     mat_i = p.material[i]
@@ -231,8 +281,8 @@ def compute_delta_and_collide(
     body_i = p.body[i]
     contact = 2.0 * c.radius
     dp = wp.vec3(0.0)
-    for k in range(neighbor_count(nb, s)):
-        j = nb.index[s, k]
+    for k in range(neighbor_count(nb, i)):
+        j = nb.index[i, k]
         d = xi - x_pred[j]
         r2 = wp.dot(d, d)
         if r2 < c.h2:
@@ -250,7 +300,7 @@ def compute_delta_and_collide(
                         s_corr = 0.5 * (s_corr + s_j)
             r = wp.sqrt(r2)
             g = spiky_grad(d, r, c.h, c.spiky_coef)
-            mj = p.mass[j]
+            mj = neighbor_mass(p, j, mi)
             if mj == mi:
                 dp += g * ((lam_i + lam[j] + s_corr) * mj / rho0)
             else:  # Macklin et al. 2014, Eq. (2), relative to m_i
@@ -286,14 +336,13 @@ def warm_start_lambda(
     What is averaged is the pressure-like m_j lambda_j (lambda is relative to the particle's mass, see the header),
     which is continuous across an interface between materials: hence the factor m_j / m_i where masses differ.
     """
-    s = wp.tid() + offset
-    i = wp.hash_grid_point_id(nb.grid, s)
+    i = wp.tid() + offset
     xi = x_pred[i]
     num = c.poly6_zero * lam_acc[i]
     den = c.poly6_zero  # the particle itself is in the sum, so den > 0
     mi = p.mass[i]
-    for k in range(neighbor_count(nb, s)):
-        j = nb.index[s, k]
+    for k in range(neighbor_count(nb, i)):
+        j = nb.index[i, k]
         d = xi - x_pred[j]
         r2 = wp.dot(d, d)
         if r2 < c.h2:
@@ -364,19 +413,18 @@ def compute_vorticity(
     V_j = m_j / rho_j uses the density of the last constraint pass. The same loop also measures the density
     at the corrected positions (Eq. (2) plus the boundary term), the one reported and used by later passes.
     """
-    s = wp.tid() + offset
-    i = wp.hash_grid_point_id(nb.grid, s)
+    i = wp.tid() + offset
     xi = x_pred[i]
     vi = v[i]
     w = wp.vec3(0.0)
     mi = p.mass[i]
     rho = mi * c.poly6_zero
-    for k in range(neighbor_count(nb, s)):
-        j = nb.index[s, k]
+    for k in range(neighbor_count(nb, i)):
+        j = nb.index[i, k]
         d = xi - x_pred[j]
         r2 = wp.dot(d, d)
         if r2 < c.h2:
-            mj = p.mass[j]
+            mj = neighbor_mass(p, j, mi)
             if mj == mi:
                 rho += mj * poly6(r2, c.h2, c.poly6_coef)
             else:  # Solenthaler & Pajarola 2008, Eq. (5), as in compute_lambda
@@ -405,19 +453,19 @@ def apply_vorticity_confinement(
 
     eps is the material's vorticity coefficient [m/s]; f is an acceleration [m/s^2].
     """
-    s = wp.tid() + offset
-    i = wp.hash_grid_point_id(nb.grid, s)
+    i = wp.tid() + offset
     xi = x_pred[i]
     wi = omega[i]
     wi_len = wp.length(wi)
+    mi = p.mass[i]
     eta = wp.vec3(0.0)
-    for k in range(neighbor_count(nb, s)):
-        j = nb.index[s, k]
+    for k in range(neighbor_count(nb, i)):
+        j = nb.index[i, k]
         d = xi - x_pred[j]
         r2 = wp.dot(d, d)
         if r2 < c.h2:
             g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
-            eta += g * ((wp.length(omega[j]) - wi_len) * p.mass[j] / density[j])
+            eta += g * ((wp.length(omega[j]) - wi_len) * neighbor_mass(p, j, mi) / density[j])
     f = wp.vec3(0.0)
     eta_len = wp.length(eta)
     if eta_len > 0.0:
@@ -444,8 +492,7 @@ def apply_xsph_viscosity(
     Between two materials the pair's coefficient is the mean of their c, times 2 m_j / (m_i + m_j), so that the
     exchange keeps momentum (a rigid particle, c = 0, then takes its share of the drag of the fluid beside it).
     """
-    s = wp.tid() + offset
-    i = wp.hash_grid_point_id(nb.grid, s)
+    i = wp.tid() + offset
     xi = x_pred[i]
     vi = v[i]
     mat_i = p.material[i]
@@ -455,19 +502,19 @@ def apply_xsph_viscosity(
     dv = wp.vec3(0.0)
     dv_pair = wp.vec3(0.0)
     acc = wp.vec3(0.0)
-    for k in range(neighbor_count(nb, s)):
-        j = nb.index[s, k]
+    for k in range(neighbor_count(nb, i)):
+        j = nb.index[i, k]
         d = xi - x_pred[j]
         r2 = wp.dot(d, d)
         if r2 < c.h2:
             if p.multiphase == 0:
-                dv += (v[j] - vi) * (poly6(r2, c.h2, c.poly6_coef) * p.mass[j] / density[j])
+                dv += (v[j] - vi) * (poly6(r2, c.h2, c.poly6_coef) * mi / density[j])
                 if kappa > 0.0:
                     r = wp.sqrt(r2)
                     if r > 0.0:
-                        acc -= d * (kappa * p.mass[j] / density[j] * cohesion_spline(r, c.h, c.cohesion_coef) / r)
+                        acc -= d * (kappa * mi / density[j] * cohesion_spline(r, c.h, c.cohesion_coef) / r)
             else:
-                mj = p.mass[j]
+                mj = neighbor_mass(p, j, mi)
                 mat_j = p.material[j]
                 vol_w = poly6(r2, c.h2, c.poly6_coef) * mj / density[j]
                 if mat_j == mat_i:
@@ -487,17 +534,26 @@ def apply_xsph_viscosity(
 
 @wp.kernel
 def commit(
+    grid: wp.uint64,
     x_pred: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
+    lam_acc_s: wp.array(dtype=float),
+    density_s: wp.array(dtype=float),
     offset: int,
-    # outputs
+    # outputs, in particle order
     x_out: wp.array(dtype=wp.vec3),
     v_out: wp.array(dtype=wp.vec3),
+    lam_acc: wp.array(dtype=float),
+    density: wp.array(dtype=float),
 ):
-    """Algorithm 1, line 23: x <- x*, with the final velocity."""
-    i = wp.tid() + offset
-    x_out[i] = x_pred[i]
-    v_out[i] = v[i]
+    """Algorithm 1, line 23: x <- x*, with the final velocity; scattered from slot order back to particle order,
+    with the summed lambda (for the next warm start) and the density."""
+    s = wp.tid() + offset
+    i = wp.hash_grid_point_id(grid, s)
+    x_out[i] = x_pred[s]
+    v_out[i] = v[s]
+    lam_acc[i] = lam_acc_s[s]
+    density[i] = density_s[s]
 
 
 @wp.kernel

@@ -9,8 +9,9 @@
 # iteration makes them rigid again, in the same iteration loop (Macklin et al. 2014, Sec. 6).
 #
 # Bodies are few: one thread per body loops over its contiguous range of particles (a gather, so no atomics and a
-# fixed summation order: deterministic on every device). Every particle of a body has the same mass, so the
-# weights m_i cancel out of c and R.
+# fixed summation order: deterministic on every device). The ranges are in particle order; the solver's arrays
+# are in slot order (pbf_warp.kernels.pbf, sort_by_cell), so a particle i is read and written at slot_of[i].
+# Every particle of a body has the same mass, so the weights m_i cancel out of c and R.
 
 import warp as wp
 
@@ -44,6 +45,7 @@ def rotation_of(a: wp.mat33):
 @wp.kernel
 def match_bodies(
     bodies: Bodies,
+    slot_of: wp.array(dtype=int),
     x_pred: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     boundary: Boundary,
@@ -53,7 +55,7 @@ def match_bodies(
     body_x: wp.array(dtype=wp.vec3),
     body_r: wp.array(dtype=wp.mat33),
 ):
-    """One thread per body: centre of mass (Eq. (5)) and rotation (Eq. (7)) of its particles x*.
+    """One thread per body: centre of mass (Eq. (5)) and rotation (Eq. (7)) of its particles x* (slot order).
 
     The goal shape is then moved as a whole out of the walls and colliders: the per-axis extremes of what
     project_collisions asks of its particles (x, the positions at the start of the substep, tell it the side
@@ -64,11 +66,11 @@ def match_bodies(
     n = bodies.count[b]
     cm = wp.vec3(0.0)
     for k in range(n):
-        cm += x_pred[first + k]
+        cm += x_pred[slot_of[first + k]]
     cm = cm / float(n)
     a = wp.mat33(0.0)
     for k in range(n):
-        a += wp.outer(x_pred[first + k] - cm, bodies.rest[first + k])
+        a += wp.outer(x_pred[slot_of[first + k]] - cm, bodies.rest[first + k])
     r = rotation_of(a)
     for _ in range(2):
         lo = wp.vec3(0.0)
@@ -76,7 +78,7 @@ def match_bodies(
         for k in range(n):
             i = first + k
             g = cm + r * bodies.rest[i]
-            d = project_collisions(g, x[i], boundary, radius) - g
+            d = project_collisions(g, x[slot_of[i]], boundary, radius) - g
             lo = wp.min(lo, d)
             hi = wp.max(hi, d)
         cm = cm + lo + hi
@@ -87,6 +89,7 @@ def match_bodies(
 @wp.kernel
 def apply_goal_positions(
     particle_body: wp.array(dtype=int),
+    slot_of: wp.array(dtype=int),
     rest: wp.array(dtype=wp.vec3),
     body_x: wp.array(dtype=wp.vec3),
     body_r: wp.array(dtype=wp.mat33),
@@ -95,10 +98,11 @@ def apply_goal_positions(
     # outputs
     x_pred: wp.array(dtype=wp.vec3),
 ):
-    """x*_i <- g_i = R q_i + c (Müller et al. 2005, Eq. (8), stiffness 1), for the rigid particles from `first` on."""
+    """x*_i <- g_i = R q_i + c (Müller et al. 2005, Eq. (8), stiffness 1), for the rigid particles from `first` on
+    (particle order; x* in slot order)."""
     i = wp.tid() + offset + first
     b = particle_body[i]
-    x_pred[i] = body_x[b] + body_r[b] * rest[i]
+    x_pred[slot_of[i]] = body_x[b] + body_r[b] * rest[i]
 
 
 @wp.kernel

@@ -112,7 +112,7 @@ def run_one(particle_count: int, device) -> BenchResult:
         used = free_before - device.free_memory  # everything the simulation holds on the card
     else:
         used = _array_bytes(sim.model, sim.model.particles, sim.model.boundary, sim.state, sim.solver,
-                            sim.solver.neighbors)
+                            sim.solver.particles, sim.solver.neighbors)
     dt = sim.dt
     with wp.ScopedDevice(sim.device):
         for _ in range(WARMUP_SUBSTEPS):

@@ -46,17 +46,35 @@ class SolverPBF:
         if model.body_count:
             wp.load_module(rigid, device=d)
 
-        # Solver scratch, apart from the State (as SPlisHSPlasH keeps m_lambda apart from m_x).
-        self.x_pred = wp.zeros(n, dtype=wp.vec3, device=d)  # x* [m]
-        self.x_iter = wp.zeros(n, dtype=wp.vec3, device=d)  # x* + delta p, Jacobi double buffer [m]
-        self.x_cheb = wp.zeros(n, dtype=wp.vec3, device=d)  # x_{k-1} of the Chebyshev semi-iteration [m]
-        self.density_solve = wp.zeros(n, dtype=float, device=d)  # rho [kg/m^3] of the latest lambda pass
-        self.density = wp.zeros(n, dtype=float, device=d)  # rho [kg/m^3] at the committed positions
-        self.lam = wp.zeros(n, dtype=float, device=d)  # lambda [m^2]
-        self.lam_acc = wp.zeros(n, dtype=float, device=d)  # lambda summed over a substep, warm pass included [m^2]
-        self.v_a = wp.zeros(n, dtype=wp.vec3, device=d)  # velocity buffers [m/s]
-        self.v_b = wp.zeros(n, dtype=wp.vec3, device=d)
-        self.omega = wp.zeros(n, dtype=wp.vec3, device=d)  # vorticity [1/s]
+        # Solver scratch, apart from the State (as SPlisHSPlasH keeps m_lambda apart from m_x). Within a substep
+        # the particle data is in the hash grid's cell order ("slots", kernels/pbf.py sort_by_cell), so that the
+        # neighbour passes read memory that lies together; only x_grid, lam_acc and density, like the State,
+        # are in particle order.
+        self.x_grid = wp.zeros(n, dtype=wp.vec3, device=d)  # x* in particle order, for the hash grid [m]
+        self.omega = self.x_grid  # vorticity [1/s], slots: the same memory, free once the lists are built
+        self.slot_of = wp.zeros(n, dtype=int, device=d)  # particle index -> its slot this substep
+        self.x_start = wp.zeros(n, dtype=wp.vec3, device=d)  # x at the start of the substep, slots [m]
+        self.x_pred = wp.zeros(n, dtype=wp.vec3, device=d)  # x*, slots [m]
+        self.x_iter = wp.zeros(n, dtype=wp.vec3, device=d)  # x* + delta p, Jacobi double buffer, slots [m]
+        self.x_cheb = wp.zeros(n, dtype=wp.vec3, device=d)  # x_{k-1} of the Chebyshev semi-iteration, slots [m]
+        self.density_solve = wp.zeros(n, dtype=float, device=d)  # rho [kg/m^3] of the latest lambda pass, slots
+        self.density_s = wp.zeros(n, dtype=float, device=d)  # rho [kg/m^3] at the committed positions, slots
+        self.density = wp.zeros(n, dtype=float, device=d)  # the same in particle order
+        self.lam = wp.zeros(n, dtype=float, device=d)  # lambda [m^2], slots
+        self.lam_acc_s = wp.zeros(n, dtype=float, device=d)  # lambda summed over a substep, warm pass incl., slots
+        self.lam_acc = wp.zeros(n, dtype=float, device=d)  # the same in particle order [m^2] (warm start, checkpoints)
+        self.v_a = wp.zeros(n, dtype=wp.vec3, device=d)  # velocity buffers [m/s], slots
+        self.v_b = wp.zeros(n, dtype=wp.vec3, device=d)  # (v_b also holds v at the start of the substep)
+        # the particles' constants in slot order: the model's table with its per-particle arrays sorted
+        mp = model.particles
+        ps = pbf.Particles()
+        for name in ("kind", "rest_density", "viscosity", "vorticity", "cohesion", "scorr_k", "scorr_n", "scorr_inv_wq",
+                     "scorr_rest", "multiphase"):
+            setattr(ps, name, getattr(mp, name))
+        ps.mass = wp.zeros(n, dtype=float, device=d)
+        ps.material = wp.zeros(n, dtype=int, device=d)
+        ps.body = wp.zeros(n, dtype=int, device=d)
+        self.particles = ps
         nb_bodies = max(model.body_count, 1)
         self.body_x = wp.zeros(nb_bodies, dtype=wp.vec3, device=d)  # bodies' centres of mass [m], last match
         self.body_r = wp.zeros(nb_bodies, dtype=wp.mat33, device=d)  # bodies' rotations from the rest shape, last match
@@ -109,52 +127,56 @@ class SolverPBF:
         """Advance by one substep dt [s]: the launch sequence of DESIGN.md, top to bottom."""
         self.constants.dt = dt
         self._predict(state_in, dt)  # 1. external forces, x* = x + dt v
-        self._find_neighbors()  # 2. hash grid on x*, neighbour lists
-        self._warm_start(state_in)  # 3. the pressure carried from the last substep, then
+        self._find_neighbors(state_in)  # 2. hash grid on x*, data sorted by cell, neighbour lists
+        self._warm_start()  # 3. the pressure carried from the last substep, then
         for it in range(self.iterations):  # a fixed number of times:
             self._lambda(it)  # lambda,
-            self._delta(state_in, it)  # delta p and collisions,
-            self._shape_match(state_in)  # then rigid bodies made rigid again
-        self._update_velocity(state_in)  # 4. v = (x* - x) / dt, contacts,
+            self._delta(it)  # delta p and collisions,
+            self._shape_match()  # then rigid bodies made rigid again
+        self._update_velocity()  # 4. v = (x* - x) / dt, contacts,
         self._vorticity()  # vorticity confinement,
         self._viscosity()  # XSPH
-        self._commit(state_out)  # 5. x = x*
+        self._commit(state_out)  # 5. x = x*, back in particle order
 
     # -- the steps, each a launch or two
     def _predict(self, state_in: State, dt: float):
         m = self.model
         self.launch(pbf.predict_positions, m.particle_count, [state_in.particle_x, state_in.particle_v, m.gravity, dt],
-                    [self.x_pred])
+                    [self.x_grid])
 
-    def _find_neighbors(self):
-        n = self.model.particle_count
-        self.grid.build(self.x_pred, self.model.smoothing_radius)
-        self.launch(pbf.build_neighbors, n, [self.grid.id, self.x_pred, self.constants],
+    def _find_neighbors(self, state_in: State):
+        m, n, ps = self.model, self.model.particle_count, self.particles
+        self.grid.build(self.x_grid, m.smoothing_radius)
+        self.launch(pbf.sort_by_cell, n,
+                    [self.grid.id, self.x_grid, state_in.particle_x, state_in.particle_v, self.lam_acc,
+                     m.particle_mass, m.particle_material, m.particle_body],
+                    [self.slot_of, self.x_pred, self.x_start, self.v_b, self.lam_acc_s, ps.mass, ps.material, ps.body])
+        self.launch(pbf.build_neighbors, n, [self.grid.id, self.x_grid, self.slot_of, self.constants],
                     [self.neighbors.count, self.neighbors.index])
 
-    def _warm_start(self, state_in: State):
-        m, c, n = self.model, self.constants, self.model.particle_count
+    def _warm_start(self):
+        c, n, ps = self.constants, self.model.particle_count, self.particles
         if self.warm_start <= 0.0:
             self.lam.zero_()
             return
         self.launch(pbf.warm_start_lambda, n,
-                    [self.neighbors, self.x_pred, self.lam_acc, m.particles, self.warm_start, c],
+                    [self.neighbors, self.x_pred, self.lam_acc_s, ps, self.warm_start, c],
                     [self.lam])
         self.launch(pbf.compute_delta_and_collide, n,
-                    [self.neighbors, state_in.particle_x, self.x_pred, self.lam, m.particles, m.boundary, c, 0.0],
+                    [self.neighbors, self.x_start, self.x_pred, self.lam, ps, self.model.boundary, c, 0.0],
                     [self.x_iter])
         self.x_pred, self.x_iter = self.x_iter, self.x_pred
 
     def _lambda(self, it: int):
         m, c, n = self.model, self.constants, self.model.particle_count
         self.launch(pbf.compute_lambda, n,
-                    [self.neighbors, self.x_pred, m.particles, m.boundary, c, 1 if it == 0 else 0],
-                    [self.density_solve, self.lam, self.lam_acc])
+                    [self.neighbors, self.x_pred, self.particles, m.boundary, c, 1 if it == 0 else 0],
+                    [self.density_solve, self.lam, self.lam_acc_s])
 
-    def _delta(self, state_in: State, it: int):
+    def _delta(self, it: int):
         m, c, n = self.model, self.constants, self.model.particle_count
         self.launch(pbf.compute_delta_and_collide, n,
-                    [self.neighbors, state_in.particle_x, self.x_pred, self.lam, m.particles, m.boundary, c, 1.0],
+                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.particles, m.boundary, c, 1.0],
                     [self.x_iter])
         if not self.chebyshev:
             self.x_pred, self.x_iter = self.x_iter, self.x_pred
@@ -162,44 +184,47 @@ class SolverPBF:
             self.x_cheb, self.x_pred, self.x_iter = self.x_pred, self.x_iter, self.x_cheb
         else:  # x_cheb holds x_{k-1}; it becomes x_{k+1}, and x_k becomes the next x_{k-1}
             self.launch(pbf.chebyshev_combine, n,
-                        [state_in.particle_x, self.x_iter, self.chebyshev_omega[it], m.boundary, c], [self.x_cheb])
+                        [self.x_start, self.x_iter, self.chebyshev_omega[it], m.boundary, c], [self.x_cheb])
             self.x_cheb, self.x_pred = self.x_pred, self.x_cheb
 
-    def _shape_match(self, state_in: State):
+    def _shape_match(self):
         m = self.model
         if m.body_count == 0:
             return
         # one thread per body: it is a single launch below the Launcher's split size
         self.launch(rigid.match_bodies, m.body_count,
-                    [m.bodies, self.x_pred, state_in.particle_x, m.boundary, m.particle_radius],
+                    [m.bodies, self.slot_of, self.x_pred, self.x_start, m.boundary, m.particle_radius],
                     [self.body_x, self.body_r])
         self.launch(rigid.apply_goal_positions, m.particle_count - m.fluid_count,
-                    [m.particle_body, m.body_rest, self.body_x, self.body_r, m.fluid_count], [self.x_pred])
+                    [m.particle_body, self.slot_of, m.body_rest, self.body_x, self.body_r, m.fluid_count], [self.x_pred])
 
-    def _update_velocity(self, state_in: State):
+    def _update_velocity(self):
         m = self.model
         self.launch(pbf.update_velocity, m.particle_count,
-                    [state_in.particle_x, self.x_pred, state_in.particle_v, m.gravity, m.boundary, self.constants],
+                    [self.x_start, self.x_pred, self.v_b, m.gravity, m.boundary, self.constants],
                     [self.v_a])
 
     def _vorticity(self):
         m, c, n, nb = self.model, self.constants, self.model.particle_count, self.neighbors
-        self.launch(pbf.compute_vorticity, n, [nb, self.x_pred, self.v_a, m.particles, self.density_solve, m.boundary, c],
-                    [self.omega, self.density])
-        self.launch(pbf.apply_vorticity_confinement, n, [nb, self.x_pred, self.v_a, self.omega, m.particles,
-                                                         self.density, c], [self.v_b])
+        ps = self.particles
+        self.launch(pbf.compute_vorticity, n, [nb, self.x_pred, self.v_a, ps, self.density_solve, m.boundary, c],
+                    [self.omega, self.density_s])
+        self.launch(pbf.apply_vorticity_confinement, n, [nb, self.x_pred, self.v_a, self.omega, ps, self.density_s, c],
+                    [self.v_b])
 
     def _viscosity(self):
         m, c, n, nb = self.model, self.constants, self.model.particle_count, self.neighbors
-        self.launch(pbf.apply_xsph_viscosity, n, [nb, self.x_pred, self.v_b, m.particles, self.density, c], [self.v_a])
+        self.launch(pbf.apply_xsph_viscosity, n, [nb, self.x_pred, self.v_b, self.particles, self.density_s, c],
+                    [self.v_a])
 
     # the phases of step(), in order, for timing them one by one (pbf_warp.bench)
     PHASES = ("_predict", "_find_neighbors", "_warm_start", "_lambda", "_delta", "_shape_match", "_update_velocity", "_vorticity",
               "_viscosity", "_commit")
 
     def _commit(self, state_out: State):
-        self.launch(pbf.commit, self.model.particle_count, [self.x_pred, self.v_a],
-                    [state_out.particle_x, state_out.particle_v])
+        self.launch(pbf.commit, self.model.particle_count,
+                    [self.grid.id, self.x_pred, self.v_a, self.lam_acc_s, self.density_s],
+                    [state_out.particle_x, state_out.particle_v, self.lam_acc, self.density])
 
     # -- read-backs (outside a step)
     def body_transforms(self) -> tuple[np.ndarray, np.ndarray]:
@@ -212,6 +237,11 @@ class SolverPBF:
         return self.body_x.numpy()[: m.body_count].copy(), self.body_q.numpy()[: m.body_count].copy()
 
     # -- diagnostics (these read back from the device)
+    def in_particle_order(self, a: wp.array) -> np.ndarray:
+        """One of the solver's slot-ordered arrays (x_pred, v_a, v_b, lam, ...) as of the last substep, read back
+        in particle order."""
+        return a.numpy()[self.slot_of.numpy()]
+
     def neighbor_counts(self) -> np.ndarray:
         """Neighbours within h of each particle at the last substep (in the grid's slot order)."""
         return self.neighbors.count.numpy().copy()

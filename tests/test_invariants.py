@@ -80,19 +80,18 @@ def test_vorticity_of_a_rigid_rotation_is_twice_the_angular_velocity():
     v = np.cross(omega_true, x - c).astype(np.float32)
     m = sim.model
     sv = sim.solver
-    xs = wp.array(x, dtype=wp.vec3, device="cpu")
-    vs = wp.array(v, dtype=wp.vec3, device="cpu")
-    sv.x_pred.assign(xs)
-    sv._find_neighbors()  # lists on these positions
+    sv.x_grid.assign(wp.array(x, dtype=wp.vec3, device="cpu"))  # x* in particle order
+    sim.state.particle_v.assign(wp.array(v, dtype=wp.vec3, device="cpu"))
+    sv._find_neighbors(sim.state)  # lists on these positions, the data sorted into slots (v into v_b)
     rest = wp.full(sim.particle_count, 1000.0, dtype=float, device="cpu")
     sv.launch(kernels.compute_vorticity, sim.particle_count,
-              [sv.neighbors, sv.x_pred, vs, m.particles, rest, m.boundary, sv.constants], [sv.omega, sv.density])
-    w = sv.omega.numpy()
+              [sv.neighbors, sv.x_pred, sv.v_b, sv.particles, rest, m.boundary, sv.constants], [sv.omega, sv.density_s])
+    w = sv.in_particle_order(sv.omega)
     interior = np.all(np.abs(x - c) < 0.5 * 12 * S - 2.5 * S, axis=1)
     assert interior.sum() > 100
     np.testing.assert_allclose(w[interior], np.tile(2 * omega_true, (interior.sum(), 1)), rtol=0, atol=0.1 * np.linalg.norm(2 * omega_true))
     # and the density of the rest lattice is the rest density, measured with the same kernel
-    np.testing.assert_allclose(sv.density.numpy()[interior], 1000.0, rtol=1e-5)
+    np.testing.assert_allclose(sv.in_particle_order(sv.density_s)[interior], 1000.0, rtol=1e-5)
 
 
 def test_cpu_runs_are_bitwise_reproducible():

@@ -71,11 +71,11 @@ def test_interface_reads_no_false_density():
     # density of Solenthaler & Pajarola, not sum_j m_j W_ij (which reads 5 % off across oil | water)
     sim = pbf.Simulator(oil_under_water(), device="cpu")
     sv = sim.solver
-    sv.x_pred.assign(sim.state.particle_x)
-    sv._find_neighbors()
+    sv.x_grid.assign(sim.state.particle_x)  # x* = x, in particle order
+    sv._find_neighbors(sim.state)  # the data sorted into slots, the lists built
     sv.lam.zero_()
     sv._lambda(0)
-    rho = sv.density_solve.numpy()
+    rho = sv.in_particle_order(sv.density_solve)
     x = sim.positions()
     names = np.array(sim.material_names)[sim.material_ids()]
     rest = np.where(names == "oil", 900.0, 1000.0)

@@ -290,7 +290,7 @@ def test_memory_estimate_matches_what_is_allocated():
     n = sim.particle_count
     total = 0
     seen = set()
-    for obj in (sim.state, sim.model, sim.solver, sim.solver.neighbors, sim.model.particles):
+    for obj in (sim.state, sim.model, sim.solver, sim.solver.neighbors, sim.model.particles, sim.solver.particles):
         for value in vars(obj).values() if hasattr(obj, "__dict__") else ():
             if isinstance(value, wp.array) and value.shape[0] == n and id(value) not in seen:
                 seen.add(id(value))
