@@ -37,7 +37,11 @@ def _build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="print JSON")
     b.add_argument("--export", action="store_true",
                    help="time the USD export per frame with synthetic frames instead (default sizes 100k,1M)")
-    b.add_argument("--frames", type=int, default=10, help="frames written per size with --export (default: 10)")
+    b.add_argument("--overhead", action="store_true",
+                   help="what materials and USD export add per frame over the bare solver (default sizes: 64k on the "
+                        "CPU, 1M on CUDA)")
+    b.add_argument("--frames", type=int, default=10,
+                   help="frames written per size with --export, or timed per configuration with --overhead (default: 10)")
     f = sub.add_parser("flatten", help="compose a stage written by 'run' into one self-contained .usdc")
     f.add_argument("stage", help="the root layer written by 'run', e.g. out/dam_break.usd")
     f.add_argument("--out", default=None, help="output .usdc (default: <stage>.flat.usdc beside it)")
@@ -154,10 +158,21 @@ def _cmd_bench(args) -> int:
         export_bench.run(sizes, frames=args.frames, as_json=args.json)
         return EXIT_OK
     device = resolve_device(args.device)
+    if args.overhead:
+        from . import overhead_bench
+
+        if args.frames < 1:
+            raise BadInput(f"--frames {args.frames}: must be at least 1")
+        default = [1_000_000] if device.is_cuda else [64_000]
+    else:
+        default = bench.DEFAULT_SIZES["cuda" if device.is_cuda else "cpu"]
     try:
-        sizes = bench.parse_sizes(args.sizes) if args.sizes else bench.DEFAULT_SIZES["cuda" if device.is_cuda else "cpu"]
+        sizes = bench.parse_sizes(args.sizes) if args.sizes else default
     except ValueError as e:
         raise BadInput(str(e)) from None
+    if args.overhead:
+        overhead_bench.run(sizes, device, frames=args.frames, as_json=args.json)
+        return EXIT_OK
     bench.run(sizes, device, as_json=args.json)
     return EXIT_OK
 

@@ -134,3 +134,18 @@ def test_bench_export_reports_per_frame_cost(capsys):
     assert r["particles"] == 2000 and r["frames"] == 3
     assert r["write_ms"] > 0 and r["copy_ms"] > 0
     assert r["mb_per_frame"] > 2000 * 32 / 1e6  # points, velocities, density, speed: 32 bytes a particle
+
+
+def test_bench_overhead_compares_like_with_like(capsys):
+    # the three configurations hold the same particles at the same substeps; the materials one is multi-phase
+    from pbf_warp.overhead_bench import _scene
+
+    bare, mats = pbf.Simulator(_scene(1000, False), device="cpu"), pbf.Simulator(_scene(1000, True), device="cpu")
+    assert bare.particle_count == mats.particle_count and not bare.model.multiphase and mats.model.multiphase
+    assert sorted(set(mats.material_names)) == ["oil", "water"]
+    assert main(["bench", "--overhead", "--sizes", "1k", "--frames", "2", "--json"]) == 0
+    import json
+
+    (r,) = json.loads(capsys.readouterr().out)
+    assert r["particles"] == bare.particle_count and r["substeps_per_frame"] == 4
+    assert set(r["ms_per_frame"]) == {"bare", "materials", "export"} and min(r["ms_per_frame"].values()) > 0

@@ -1,0 +1,114 @@
+"""What materials and export add to a frame: ``pbf-warp bench --overhead``.
+
+Three simulations of the standard block (pbf_warp.bench.standard_scene), each at a fixed 4 substeps a frame
+(max_substeps = substeps, so the CFL rule cannot give one more work than another):
+
+- ``bare``: water only, nothing written;
+- ``materials``: the same particles, the upper half of the block oil (another rest density, viscosity and
+  s_corr), so the solve takes its multi-material terms;
+- ``export``: the bare scene, every frame handed to a UsdExporter writing into a temporary folder.
+
+Their frames are timed round-robin (a frame of each in turn, after a warm-up), so that the load of a shared
+machine falls on all three alike, and the median frame of each is compared with the bare one's. The frame time
+is what the simulating thread spends: Simulator.step and, with export, UsdExporter.write_frame (the layer
+itself is written beside it, see pbf_warp.usd_export).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from .bench import RADIUS, standard_scene
+from .scene import scene_from_dict
+from .simulator import Simulator
+
+WARMUP_FRAMES = 3
+
+
+def _scene(particle_count: int, materials: bool):
+    base = standard_scene(particle_count)
+    lo, hi = base.fluids[0].lower, base.fluids[0].upper
+    side = hi[1] - lo[1]
+    raw = {
+        "name": base.name + ("_materials" if materials else ""),
+        "description": "standard benchmark block" + (", upper half oil" if materials else ""),
+        "simulation": {"fps": 60, "substeps": 4, "max_substeps": 4, "iterations": 4},
+        "domain": {"lower": list(base.domain.lower), "upper": list(base.domain.upper)},
+        "particles": {"radius": RADIUS},
+    }
+    if materials:
+        # split on a lattice plane (spacing 2r), so the two blocks hold the same particles as the one
+        mid = lo[1] + round(side / 2 / (2 * RADIUS)) * 2 * RADIUS
+        raw["fluid"] = [{"material": "water", "lower": list(lo), "upper": [hi[0], mid, hi[2]]},
+                        {"material": "oil", "lower": [lo[0], mid, lo[2]], "upper": list(hi)}]
+    else:
+        raw["fluid"] = [{"material": "water", "lower": list(lo), "upper": list(hi)}]
+    return scene_from_dict(raw, "bench")
+
+
+@dataclass
+class OverheadResult:
+    device: str
+    particles: int
+    frames: int
+    substeps_per_frame: int
+    ms_per_frame: dict  # configuration -> median ms per frame
+    overhead_percent: dict  # configuration -> percent over bare
+
+
+def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
+    device = wp.get_device(device)
+    sims = {"bare": Simulator(_scene(particle_count, False), device=device),
+            "materials": Simulator(_scene(particle_count, True), device=device),
+            "export": Simulator(_scene(particle_count, False), device=device)}
+    counts = {k: s.particle_count for k, s in sims.items()}
+    if len(set(counts.values())) != 1:
+        raise RuntimeError(f"the configurations hold different particle counts: {counts}")
+    from .usd_export import UsdExporter
+
+    times = {k: [] for k in sims}
+    with tempfile.TemporaryDirectory(prefix="pbf-warp-overhead-") as tmp:
+        with UsdExporter(Path(tmp) / "overhead.usd", fps=sims["export"].scene.simulation.fps) as exporter:
+            for f in range(WARMUP_FRAMES + frames):
+                for name, sim in sims.items():
+                    wp.synchronize_device(device)
+                    t0 = time.perf_counter()
+                    sim.step()
+                    if name == "export":
+                        exporter.write_frame(sim)
+                    wp.synchronize_device(device)
+                    if f >= WARMUP_FRAMES:
+                        times[name].append(time.perf_counter() - t0)
+    med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
+    substeps = {s.substep_history[-1] for s in sims.values()}
+    return OverheadResult(
+        device=f"{device.alias} ({device.name})",
+        particles=counts["bare"],
+        frames=frames,
+        substeps_per_frame=max(substeps),
+        ms_per_frame=med,
+        overhead_percent={k: 100.0 * (v / med["bare"] - 1.0) for k, v in med.items() if k != "bare"},
+    )
+
+
+def run(sizes, device, frames: int = 10, as_json: bool = False) -> list[OverheadResult]:
+    results = []
+    for n in sizes:
+        r = run_one(n, device, frames)
+        results.append(r)
+        if not as_json:
+            ms = r.ms_per_frame
+            print(f"{r.particles:>9d} particles  [{r.device}, {r.substeps_per_frame} substeps/frame, median of "
+                  f"{r.frames} frames each, round-robin]  bare {ms['bare']:.2f} ms/frame  "
+                  f"materials {ms['materials']:.2f} ({r.overhead_percent['materials']:+.1f} %)  "
+                  f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %)", flush=True)
+    if as_json:
+        print(json.dumps([asdict(r) for r in results], indent=2))
+    return results
