@@ -96,6 +96,19 @@ def neighbor_mass(p: Particles, j: int, mi: float):
     return p.mass[j]
 
 
+@wp.func
+def scorr_power(t: float, n: float):
+    """t^n of s_corr (Eq. (13)): by multiplication where n is a whole number up to 8 (the paper's n = 4), which
+    costs a few multiplies instead of wp.pow's logarithm and exponential; wp.pow otherwise."""
+    k = int(n)
+    if float(k) == n and k >= 0 and k <= 8:
+        r = float(1.0)
+        for _ in range(k):
+            r = r * t
+        return r
+    return wp.pow(t, n)
+
+
 @wp.kernel
 def predict_positions(
     x: wp.array(dtype=wp.vec3),
@@ -287,16 +300,16 @@ def compute_delta_and_collide(
         r2 = wp.dot(d, d)
         if r2 < c.h2:
             # s_corr is nonzero only where W_ij > W(2r), i.e. closer than the rest spacing 2r, whatever the
-            # material's k, n and dq: most pairs skip the pow
+            # material's k, n and dq: most pairs skip the power
             s_corr = float(0.0)
             if r2 < contact * contact and scorr_scale > 0.0:
                 w = poly6(r2, c.h2, c.poly6_coef)
-                s_corr = -k_i * scorr_scale * wp.max(wp.pow(w * inv_wq_i, n_i) - rest_i, 0.0)
+                s_corr = -k_i * scorr_scale * wp.max(scorr_power(w * inv_wq_i, n_i) - rest_i, 0.0)
                 if p.multiphase != 0:
                     mat_j = p.material[j]
                     if mat_j != mat_i:  # the mean of the two materials' s_corr, so the pair term stays symmetric
                         s_j = -p.scorr_k[mat_j] * scorr_scale * wp.max(
-                            wp.pow(w * p.scorr_inv_wq[mat_j], p.scorr_n[mat_j]) - p.scorr_rest[mat_j], 0.0)
+                            scorr_power(w * p.scorr_inv_wq[mat_j], p.scorr_n[mat_j]) - p.scorr_rest[mat_j], 0.0)
                         s_corr = 0.5 * (s_corr + s_j)
             r = wp.sqrt(r2)
             g = spiky_grad(d, r, c.h, c.spiky_coef)
