@@ -332,7 +332,6 @@ class DistributedSimulator(Simulator):
         self.state = m.state()
         self.solver = SolverPBF(m, self.params, workers=self.workers)
         self.solver.hooks = self
-        self._identity = wp.array(np.arange(self.capacity, dtype=np.int32), dtype=int, device=self.device)
         self._recv_x = wp.zeros(self.capacity, dtype=wp.vec3, device=self.device)
         self._host_recv = wp.zeros(self.capacity, dtype=wp.vec3, device="cpu", pinned=self.device.is_cuda)
         self._send_buffers(self.capacity)
@@ -354,15 +353,14 @@ class DistributedSimulator(Simulator):
         self._gid = np.zeros(capacity, np.int32)
 
     def _slot_of(self):
-        """Where each particle's entry is in the solver's scratch arrays (the solver's own map if it has one)."""
-        slot = getattr(self.solver, "slot_of", None)
-        return self._identity if slot is None else slot
+        """Where each particle's entry is in the solver's scratch arrays within a substep (SolverPBF sorts them
+        by grid cell: solver.slot_of)."""
+        return self.solver.slot_of
 
     def _carried_index(self, n: int) -> np.ndarray:
-        """Where particles 0 .. n-1 are in the scratch arrays read between substeps (the warm-start lambda sum
-        lam_acc and the density): the same map as within a substep. The one place to change if a solver keeps
-        those in particle order between substeps while its other scratch is in slot order."""
-        return self._slot_of().numpy()[:n]
+        """Where particles 0 .. n-1 are in the arrays read between substeps (the warm-start lambda sum lam_acc
+        and the density): SolverPBF's commit scatters those back to particle order, so the identity."""
+        return np.arange(n)
 
     # -- host views of the rank's arrays
     def _host(self, a: wp.array, n: int) -> np.ndarray:
