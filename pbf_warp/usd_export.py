@@ -54,15 +54,14 @@ applications that handle value clips poorly (that needs the whole animation in m
 from __future__ import annotations
 
 import os
-import queue
-import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
+from . import usd_writer
 from .materials import COLOR_VELOCITY, default_speed_max, speed_colors
 
 WORLD_PATH = "/World"
@@ -133,7 +132,11 @@ def _export_atomically(layer: Sdf.Layer, path: Path, fmt: str | None = None):
     if not ok:
         tmp.unlink(missing_ok=True)
         raise _write_error(path, "USD could not write the layer")
-    os.replace(tmp, path)
+    try:
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _write_error(path: Path, detail: str) -> OSError:
@@ -152,7 +155,7 @@ def _write_error(path: Path, detail: str) -> OSError:
 
 
 class ExportError(RuntimeError):
-    """Writing the stage failed (the writer thread's error, e.g. a full disk, is the cause)."""
+    """Writing the stage failed (the writer's error, e.g. a full disk, is the cause)."""
 
 
 @dataclass
@@ -195,17 +198,23 @@ class _Static:
 
 @dataclass
 class ExportTimings:
-    """Where export time goes [s], over ``frames`` frames: ``copy`` in the caller's thread (the numpy copies
-    of the simulator's arrays), ``wait`` in the caller's thread for a free queue slot (only when the writer
-    falls behind), ``write`` in the writer thread (building the frame's layer, writing it, renaming it, and
-    rewriting the root), ``write_max`` the slowest frame's write; ``bytes_written`` by the frame layers."""
+    """Where export time goes [s], over ``frames`` frames. In the caller's (simulation) thread: ``copy``, reading
+    the simulator's arrays and copying them into a shared-memory slot, and ``wait``, waiting for a free slot (only
+    when the writer falls behind), with ``stall_max`` the longest that one ``write_frame`` took in all. In the
+    writer: ``write`` (building the frame's layer, writing it, renaming it, and rewriting the root), ``write_max``
+    the slowest frame's write; ``bytes_written`` by the frame layers."""
 
     frames: int = 0
     copy: float = 0.0
     wait: float = 0.0
+    stall_max: float = 0.0
     write: float = 0.0
     write_max: float = 0.0
     bytes_written: int = 0
+
+
+WRITER_PROCESS = "process"
+WRITER_THREAD = "thread"
 
 
 class UsdExporter:
@@ -218,35 +227,40 @@ class UsdExporter:
                 usd.write_frame(sim)
 
     path: the root layer (``.usd``, ``.usda`` or ``.usdc``); an existing stage there is replaced. fps: frames
-    per second, also the stage's time codes per second. queue_size: frames that may wait for the writer thread.
+    per second, also the stage's time codes per second. queue_size: frames that may wait for the writer.
+    writer: ``"process"`` (default), a writer process of its own, so that USD's work never holds this process's
+    GIL; or ``"thread"``, a thread of this process (for embedded Pythons that cannot start a child: there the
+    simulation thread waits while USD serialises a layer). Both run the same code (``pbf_warp.usd_writer``).
 
     Frame k is written at time code k (``sim.frame``). Time codes must be integers that grow by a constant
     stride. The particle set (count, order, materials) must not change during a run. Leaving the ``with``
     block — also by an exception or Ctrl-C — writes every frame already handed to ``write_frame``.
     """
 
-    def __init__(self, path: str | Path, fps: float = 60.0, *, queue_size: int = 4):
+    def __init__(self, path: str | Path, fps: float = 60.0, *, queue_size: int = 4, writer: str = WRITER_PROCESS):
         if not fps > 0:
             raise ValueError(f"fps must be positive, got {fps}")
         if queue_size < 1:
             raise ValueError(f"queue_size must be at least 1, got {queue_size}")
+        if writer not in (WRITER_PROCESS, WRITER_THREAD):
+            raise ValueError(f"writer {writer!r}: expected {WRITER_PROCESS!r} or {WRITER_THREAD!r}")
         self.path = Path(path)
         if self.path.suffix not in (".usd", ".usda", ".usdc"):
             raise ValueError(f"{self.path}: expected a .usd, .usda or .usdc file")
         self.fps = float(fps)
         self.frames_dir = frames_dir(self.path)
         self.queue_size = int(queue_size)
-        self.frames_written = 0  # frames on disk and named by the root layer
+        self.writer = writer
+        self.frames_written = 0  # frames on disk and named by the root layer (as far as the writer has said)
         self.timings = ExportTimings()
-        self._queue: queue.Queue | None = None
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None  # set by the writer thread; it writes nothing after it
+        self._queue = None  # usd_writer.FrameQueue
+        self._error: BaseException | None = None  # the writer's; it writes nothing after it
         self._error_reported = False
         self._static: _Static | None = None
+        self._frames_before = 0  # frames kept from the stage resumed
         self._first_time: int | None = None
         self._last_time: int | None = None
         self._stride: int | None = None
-        self._root: Sdf.Layer | None = None
 
     # -- the caller's side
     def __enter__(self):
@@ -259,10 +273,10 @@ class UsdExporter:
 
     @property
     def is_open(self) -> bool:
-        return self._thread is not None
+        return self._queue is not None
 
     def open(self):
-        """Clear what an earlier export left at this path and start the writer thread."""
+        """Clear what an earlier export left at this path and start the writer."""
         if self.is_open:
             return self
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -274,9 +288,7 @@ class UsdExporter:
                 f.name.startswith("frame.") and f.suffix == ".usdc"
             ):
                 f.unlink()
-        self._queue = queue.Queue(maxsize=self.queue_size)
-        self._thread = threading.Thread(target=self._writer_loop, name=f"usd-writer {self.path.name}", daemon=True)
-        self._thread.start()
+        self._start_writer()
         return self
 
     def resume(self, sim):
@@ -302,9 +314,9 @@ class UsdExporter:
                              "is not on disk")
         self._static = self._static_from(sim, sim.particle_count)
         self._first_time, self._last_time, self._stride = first, frame, 1
-        self.frames_written = frame - first
-        self._write_root(frame)
-        self.frames_written = frame - first + 1
+        # the root is rewritten here, once, by the same code the writer uses
+        _StageWriter(self.path, self.fps, self._static, frames_written=frame - first).write_root(frame, first, 1)
+        self._frames_before = self.frames_written = frame - first + 1
         for f in self.frames_dir.iterdir():
             if f.name.startswith(_TMP_PREFIX):
                 f.unlink()
@@ -312,49 +324,74 @@ class UsdExporter:
                 k = f.name[len("frame."):-len(".usdc")]
                 if k.isdigit() and int(k) > frame:
                     f.unlink()
-        self._queue = queue.Queue(maxsize=self.queue_size)
-        self._thread = threading.Thread(target=self._writer_loop, name=f"usd-writer {self.path.name}", daemon=True)
-        self._thread.start()
+        self._start_writer()
         return self
 
     def write_frame(self, sim, time_code: int | None = None):
         """Hand the simulator's current state to the writer, at ``time_code`` (default: ``sim.frame``).
 
-        Reads ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy copies); on the first frame
-        also ``sim.particle_radius``, ``sim.material_ids()``, ``sim.material_names`` and ``sim.scene``. Waits
-        only when ``queue_size`` frames are already waiting for the writer.
+        Reads ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy copies) and copies them into
+        a free slot of the shared queue; on the first frame also ``sim.particle_radius``, ``sim.material_ids()``,
+        ``sim.material_names`` and ``sim.scene``. Waits only when ``queue_size`` frames are already waiting for
+        the writer.
         """
         if not self.is_open:
             raise RuntimeError("UsdExporter is not open: use it as a context manager or call open() first")
+        self._take_replies()
         self._raise_writer_error()
         t = self._check_time(sim.frame if time_code is None else time_code)
         t0 = time.perf_counter()
-        x = np.ascontiguousarray(sim.positions(), dtype=np.float32)
-        v = np.ascontiguousarray(sim.velocities(), dtype=np.float32)
-        rho = np.ascontiguousarray(sim.densities(), dtype=np.float32)
+        x = np.asarray(sim.positions(), dtype=np.float32)
+        v = np.asarray(sim.velocities(), dtype=np.float32)
+        rho = np.asarray(sim.densities(), dtype=np.float32)
         if self._static is None:
             self._static = self._static_from(sim, len(x))
         bodies = None
         if self._static.body_count:
-            bodies = tuple(np.ascontiguousarray(a, dtype=np.float32) for a in sim.body_transforms())
+            bodies = tuple(np.asarray(a, dtype=np.float32) for a in sim.body_transforms())
         elif len(x) != self._static.particle_count:
             raise ValueError(
                 f"particle count changed from {self._static.particle_count} to {len(x)}: "
                 "a UsdExporter writes one fixed particle set per stage"
             )
+        if not self._queue.is_set_up:
+            self._set_up_queue()
         t1 = time.perf_counter()
-        self._put(("frame", t, x, v, rho, bodies))
+        try:
+            slot, views = self._queue.acquire()  # waits only when every slot is taken
+        except usd_writer.WriterDied:
+            pass  # its reason is among the replies
+        self._take_replies()
+        self._raise_writer_error()
+        t2 = time.perf_counter()
+        views["x"][...] = x
+        views["v"][...] = v
+        views["rho"][...] = rho
+        if bodies is not None:
+            views["body_pos"][...] = bodies[0]
+            views["body_quat"][...] = bodies[1]
+        try:
+            self._queue.submit(slot, (t, self._first_time, self._stride or 1))
+        except usd_writer.WriterDied:
+            self._take_replies()
+            self._raise_writer_error()
         self._last_time = t
-        self.timings.copy += t1 - t0
-        self.timings.wait += time.perf_counter() - t1
+        t3 = time.perf_counter()
+        self.timings.copy += (t1 - t0) + (t3 - t2)
+        self.timings.wait += t2 - t1
+        self.timings.stall_max = max(self.timings.stall_max, t3 - t0)
 
     def close(self):
-        """Write every frame handed over so far, stop the writer thread, and raise any error it met."""
+        """Write every frame handed over so far, stop the writer, and raise any error it met."""
         if not self.is_open:
             return
-        self._queue.put(None)
-        self._thread.join()
-        self._thread = None
+        q, self._queue = self._queue, None
+        try:
+            q.close()
+        except usd_writer.WriterDied:
+            pass
+        finally:
+            self._take_replies(q)
         if not self._error_reported:
             self._raise_writer_error()
 
@@ -363,6 +400,43 @@ class UsdExporter:
         if self.is_open:
             raise RuntimeError("close the exporter before flattening its stage")
         return flatten(self.path, dst)
+
+    def _start_writer(self):
+        self._queue = usd_writer.FrameQueue(
+            f"{__name__}:_stage_writer", (str(self.path), self.fps), slot_count=self.queue_size, mode=self.writer,
+            name=f"usd-writer {self.path.name}",
+        )
+
+    def _set_up_queue(self):
+        """Size the shared slots for this particle set, and put the per-particle static arrays beside them."""
+        s = self._static
+        n, b = s.particle_count, s.body_count
+        arrays = {"material_ids": s.material_ids}
+        if s.speed_max is not None:
+            arrays["speed_max"] = s.speed_max
+        if s.body_ids is not None:
+            arrays["body_ids"] = s.body_ids
+        frame = {"x": (np.float32, (n, 3)), "v": (np.float32, (n, 3)), "rho": (np.float32, (n,))}
+        if b:
+            frame |= {"body_pos": (np.float32, (b, 3)), "body_quat": (np.float32, (b, 4))}
+        views = self._queue.set_up({k: (a.dtype, a.shape) for k, a in arrays.items()}, frame,
+                                   header=(replace(s, **{k: None for k in arrays}), self._frames_before))
+        for k, a in arrays.items():
+            views[k][...] = a
+
+    def _take_replies(self, q=None):
+        q = q or self._queue
+        q.poll(0)
+        for msg in q.take_replies():
+            if msg[0] == "done":
+                _, dt, nbytes = msg[1]
+                self.frames_written += 1
+                self.timings.frames += 1
+                self.timings.write += dt
+                self.timings.write_max = max(self.timings.write_max, dt)
+                self.timings.bytes_written += nbytes
+            elif self._error is None:  # "error": the first one is the cause
+                self._error = msg[1]
 
     def _check_time(self, time_code) -> int:
         t = float(time_code)
@@ -420,14 +494,6 @@ class UsdExporter:
             body_rest_centers=body_rest,
         )
 
-    def _put(self, item):
-        while True:  # wait for a free slot, but never on a writer that has died
-            try:
-                self._queue.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                self._raise_writer_error()
-
     def _raise_writer_error(self):
         if self._error is not None and not self._error_reported:
             self._error_reported = True
@@ -437,29 +503,45 @@ class UsdExporter:
         if self._error is not None:
             raise ExportError(f"{self.path}: the USD writer stopped after an error (reported above)")
 
-    # -- the writer thread
-    def _writer_loop(self):
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            if self._error is not None:
-                continue  # keep draining so the caller never blocks; it raises the error
-            try:
-                t0 = time.perf_counter()
-                _, t, x, v, rho, bodies = item
-                if self.frames_written == 0:
-                    self._write_static(self._static)
-                    self._write_manifest()
-                self._write_clip(t, x, v, rho, bodies)
-                self._write_root(t)
-                self.frames_written += 1
-                dt = time.perf_counter() - t0
-                self.timings.frames += 1
-                self.timings.write += dt
-                self.timings.write_max = max(self.timings.write_max, dt)
-            except BaseException as e:  # handed to the caller's thread
-                self._error = e
+
+def _stage_writer(config, static_views: dict, header) -> "_StageWriter":
+    """The handler that usd_writer builds in the writer process (or thread)."""
+    path, fps = config
+    small, frames_written = header
+    static = replace(small, **{k: np.array(a) for k, a in static_views.items()})  # own copies, kept all run
+    return _StageWriter(Path(path), fps, static, frames_written=frames_written)
+
+
+class _StageWriter:
+    """Writes the layers of one stage: the static layer and manifest (with the first frame of a new stage), one
+    layer per frame, and the root. The only code that writes them, in the writer process or thread alike."""
+
+    def __init__(self, path: Path, fps: float, static: _Static, *, frames_written: int = 0):
+        self.path = path
+        self.fps = fps
+        self.frames_dir = frames_dir(path)
+        self._static = static
+        self.frames_written = frames_written
+        self._root: Sdf.Layer | None = None
+
+    # the usd_writer handler interface
+    def frame(self, header, views: dict, release) -> tuple:
+        """Write the frame in `views` at time code t = header[0]; returns (t, seconds, bytes of its layer)."""
+        t0 = time.perf_counter()
+        t, first, stride = header
+        bodies = (views["body_pos"], views["body_quat"]) if "body_pos" in views else None
+        layer = self._clip_layer(t, views["x"], views["v"], views["rho"], bodies)
+        release()  # the layer holds its own copies: the slot can take the next frame
+        if self.frames_written == 0:
+            self._write_static(self._static)
+            self._write_manifest()
+        nbytes = self._write_clip(t, layer)
+        self.write_root(t, first, stride)
+        self.frames_written += 1
+        return t, time.perf_counter() - t0, nbytes
+
+    def close(self):
+        pass
 
     def _new_layer(self, fmt: str) -> Sdf.Layer:
         layer = Sdf.Layer.CreateAnonymous("." + fmt)
@@ -470,7 +552,7 @@ class UsdExporter:
     def _animated(self) -> dict:
         return {**_ANIMATED, **(_ANIMATED_COLORS if self._static.animated_colors else {})}
 
-    def _write_clip(self, t: int, x, v, rho, bodies=None):
+    def _clip_layer(self, t: int, x, v, rho, bodies=None) -> Sdf.Layer:
         """The layer of frame t: points, velocities, extent, density and speed at time code t (and the colours of
         a velocity scheme, and the bodies' transforms)."""
         r = self._static.radius
@@ -505,9 +587,13 @@ class UsdExporter:
                 q = quat[b]  # (x, y, z, w)
                 orient = Sdf.AttributeSpec(bprim, "xformOp:orient", _BODY_ANIMATED["xformOp:orient"])
                 layer.SetTimeSample(orient.path, float(t), Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])))
+        return layer
+
+    def _write_clip(self, t: int, layer: Sdf.Layer) -> int:
+        """Put frame t's layer in place; returns its size [bytes]."""
         target = self.frames_dir / frame_file_name(t)
         _export_atomically(layer, target)
-        self.timings.bytes_written += target.stat().st_size
+        return target.stat().st_size
 
     def _write_manifest(self):
         """The attributes the clips animate, so that opening the stage need not open every clip to find them."""
@@ -521,8 +607,9 @@ class UsdExporter:
                 Sdf.AttributeSpec(bprim, name, type_name)
         _export_atomically(layer, self.frames_dir / MANIFEST_NAME)
 
-    def _write_root(self, t: int):
-        """Stage metadata and the clip template, ending at frame t; small and the same size at any frame."""
+    def write_root(self, t: int, first: int, stride: int):
+        """Stage metadata and the clip template from frame `first` to frame t; small and the same size at any
+        frame."""
         if self._root is None:
             root = self._new_layer(_layer_format(self.path))
             root.pseudoRoot.SetInfo(UsdGeom.Tokens.upAxis, UsdGeom.Tokens.y)
@@ -535,8 +622,6 @@ class UsdExporter:
                 Sdf.CreatePrimInLayer(root, BODIES_PATH)
             self._root = root
         root = self._root
-        first = self._first_time
-        stride = self._stride or 1
         root.startTimeCode = float(first)
         root.endTimeCode = float(t)
         clips = {

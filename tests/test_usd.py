@@ -304,23 +304,43 @@ def test_particle_count_is_fixed(tmp_path):
             usd.write_frame(SyntheticFrames(60), time_code=1)
 
 
-def test_a_writer_error_reaches_the_caller_and_keeps_earlier_frames(tmp_path, monkeypatch):
+@pytest.mark.parametrize("writer", ["process", "thread"])
+def test_a_writer_error_reaches_the_caller_and_keeps_earlier_frames(tmp_path, writer):
+    # a real error in the writer: a folder stands where frame 3's layer must go, so renaming it into place fails
     path = tmp_path / "e.usd"
     src = SyntheticFrames(50)
-    real = usd_export.UsdExporter._write_clip
-
-    def failing(self, t, *args):
-        if t == 3:
-            raise OSError(28, "No space left on device")
-        return real(self, t, *args)
-
-    monkeypatch.setattr(usd_export.UsdExporter, "_write_clip", failing)
-    with pytest.raises(RuntimeError, match="No space left"):
-        with pbf.UsdExporter(path, fps=24, queue_size=1) as usd:
+    usd = pbf.UsdExporter(path, fps=24, queue_size=1, writer=writer)
+    with pytest.raises(usd_export.ExportError, match="Is a directory") as caught:
+        with usd:
+            (usd_export.frames_dir(path) / "frame.000003.usdc").mkdir()
             for _ in range(50):
                 usd.write_frame(src)
                 src.step()
+    cause = caught.value.__cause__
+    assert isinstance(cause, IsADirectoryError) and cause.filename.endswith("frame.000003.usdc")  # what the CLI prints
+    assert "after 3 frame(s)" in str(caught.value)
     stage = Usd.Stage.Open(str(path))
+    assert _fluid(stage).GetPointsAttr().GetTimeSamples() == [0.0, 1.0, 2.0]
+    assert not list(tmp_path.rglob(".tmp-*"))  # the layer that could not be renamed was removed
+
+
+def test_a_writer_error_from_usd_itself_is_one_clear_error(tmp_path, monkeypatch):
+    # the thread writer runs the same layer code in this process, where a test can make it fail
+    real = usd_export._StageWriter._write_clip
+
+    def failing(self, t, layer):
+        if t == 3:
+            raise OSError(28, "No space left on device")
+        return real(self, t, layer)
+
+    monkeypatch.setattr(usd_export._StageWriter, "_write_clip", failing)
+    with pytest.raises(RuntimeError, match="No space left"):
+        with pbf.UsdExporter(tmp_path / "n.usd", fps=24, queue_size=1, writer="thread") as usd:
+            src = SyntheticFrames(50)
+            for _ in range(50):
+                usd.write_frame(src)
+                src.step()
+    stage = Usd.Stage.Open(str(tmp_path / "n.usd"))
     assert _fluid(stage).GetPointsAttr().GetTimeSamples() == [0.0, 1.0, 2.0]
 
 
