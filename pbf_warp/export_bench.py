@@ -1,14 +1,18 @@
-"""The cost of USD export per frame, measured with synthetic frames (no simulation): ``pbf-warp bench --export``.
+"""The cost of USD export per frame, measured with synthetic frames: ``pbf-warp bench --export``.
 
 A stand-in for a Simulator hands the exporter N particles whose positions, velocities and densities change every
-frame (so nothing can be cached or compressed away between frames). Reported per frame: the time the caller's
-thread spends copying the arrays (what the simulation pays), the time the writer thread spends building,
-writing and renaming the layers (what overlaps the simulation), and the bytes written.
+frame (so nothing can be cached or compressed away between frames), and its step() does a fixed amount of
+GIL-releasing numpy work, as a CPU solver's kernel launches do. Each size runs three times: export off, with the
+writer process (the default) and with the writer thread. Reported per frame: what the simulation thread pays in
+``write_frame`` (copying the arrays into a queue slot, and waiting for a free slot), how much longer its steps
+take (a writer that holds the GIL, or takes a CPU core, delays them), the frame time against the solver alone,
+the writer's own time (building, writing and renaming the layers) and the bytes written.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -55,56 +59,146 @@ class SyntheticFrames:
         return np.zeros(len(self._x), np.int32)
 
 
+class StandInSolver(SyntheticFrames):
+    """SyntheticFrames whose step() also does a solver's share of work: `launches` passes of numpy arithmetic over
+    the particle arrays. Like Warp's CPU kernels (ctypes calls), each pass releases the GIL while it computes and
+    needs it back between passes, so a writer that holds the GIL delays it, and a writer process competes with it
+    only for the CPU cores."""
+
+    def __init__(self, particle_count: int, launches: int, **kw):
+        super().__init__(particle_count, **kw)
+        self.launches = int(launches)
+        self._scratch = np.empty_like(self._x)
+
+    def step(self):
+        for _ in range(self.launches):
+            np.multiply(self._x, np.float32(1.0000001), out=self._scratch)
+        super().step()
+
+
+def calibrate_launches(particle_count: int, solver_ms: float) -> int:
+    """How many StandInSolver passes take `solver_ms` [ms] at this size on this machine (best of 5 timings)."""
+    probe = StandInSolver(particle_count, 20)
+    best = np.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        probe.step()
+        best = min(best, (time.perf_counter() - t0) / 20)
+    return max(1, round(solver_ms * 1e-3 / best))
+
+
+@dataclass
+class WriterCost:
+    """What the simulation thread pays per frame with one kind of writer [ms], over the frames of a run."""
+
+    copy_ms: float  # in write_frame: reading the arrays and copying them into a queue slot
+    wait_ms: float  # in write_frame: waiting for a free slot (the writer fell behind)
+    stall_max_ms: float  # the longest write_frame
+    step_ms: float  # the stand-in solver's step, mean: it grows when the writer takes the GIL or a core from it
+    frame_ms: float  # step + write_frame, mean: the simulation's frame time with export on
+    loss_pct: float  # frame_ms against the solver alone
+    write_ms: float  # in the writer: build, write and rename the layer, rewrite the root
+    write_max_ms: float
+    startup_ms: float  # open() to the first frame on disk: the writer's start and the static layer, once a run
+
+
 @dataclass
 class ExportCost:
     particles: int
     frames: int
-    copy_ms: float  # per frame, in the caller's (simulation) thread
-    write_ms: float  # per frame, in the writer thread
+    copy_ms: float  # per frame, in the caller's (simulation) thread: the process writer (the default)
+    wait_ms: float
+    stall_max_ms: float
+    write_ms: float  # per frame, in the writer process
     write_max_ms: float
     mb_per_frame: float
-    wall_ms: float  # per frame, end to end with the writer as the bottleneck
+    wall_ms: float  # per frame, end to end (including the writer finishing the last frames on close)
+    solver_ms: float  # the stand-in solver's frame alone, export off
+    process: WriterCost
+    thread: WriterCost
 
 
-def measure(particle_count: int, frames: int = 10, directory: str | Path | None = None) -> ExportCost:
+def _timed_run(src, frames: int, directory: Path, writer: str | None):
+    """frames frames of src, written by `writer` ("process", "thread" or None: export off): the step times [s],
+    the exporter, the wall time [s] and the time to the first frame on disk [s] (the writer's start-up). The
+    first frame is waited for, so the frames after it show the steady state."""
     from .usd_export import UsdExporter
 
-    src = SyntheticFrames(particle_count)
+    steps = []
+    t0 = time.perf_counter()
+    if writer is None:
+        for _ in range(frames):
+            t = time.perf_counter()
+            src.step()
+            steps.append(time.perf_counter() - t)
+        return steps, None, time.perf_counter() - t0, 0.0
+    with UsdExporter(directory / f"{writer}.usd", fps=60, writer=writer) as usd:
+        usd.write_frame(src)
+        usd.flush()  # the writer's start and the static layer: once per run, not per frame
+        startup = time.perf_counter() - t0
+        usd.timings = type(usd.timings)()  # count the frames after it
+        for _ in range(frames - 1):
+            t = time.perf_counter()
+            src.step()
+            steps.append(time.perf_counter() - t)
+            usd.write_frame(src)
+    return steps, usd, time.perf_counter() - t0, startup
+
+
+def measure(particle_count: int, frames: int = 10, directory: str | Path | None = None, *,
+            solver_ns_per_particle: float = 1000.0) -> ExportCost:
+    """The export cost at this size: the stand-in solver alone, then with the process writer and the thread
+    writer. solver_ns_per_particle: the stand-in solver's frame time per particle [ns] (default 1 us: 100 ms a
+    frame at 100k particles, 1 s at 1M), slower than the writer so that the queue does not fill."""
+    launches = calibrate_launches(particle_count, solver_ns_per_particle * particle_count * 1e-6)
     tmp = Path(tempfile.mkdtemp(prefix="pbf-warp-export-", dir=directory))
     try:
-        t0 = time.perf_counter()
-        with UsdExporter(tmp / "bench.usd", fps=60) as usd:
-            usd.write_frame(src)
-            for _ in range(frames - 1):
-                src.step()
-                usd.write_frame(src)
-        wall = time.perf_counter() - t0
-        t = usd.timings
+        off, _, _, _ = _timed_run(StandInSolver(particle_count, launches), frames, tmp, None)
+        solver = 1e3 * float(np.mean(off))
+        costs, walls = {}, {}
+        for writer in ("process", "thread"):
+            steps, usd, wall, startup = _timed_run(StandInSolver(particle_count, launches), frames, tmp, writer)
+            t = usd.timings
+            frame = 1e3 * (sum(steps) + t.copy + t.wait) / t.frames
+            costs[writer] = WriterCost(
+                copy_ms=1e3 * t.copy / t.frames, wait_ms=1e3 * t.wait / t.frames, stall_max_ms=1e3 * t.stall_max,
+                step_ms=1e3 * float(np.mean(steps)) if steps else 0.0, frame_ms=frame,
+                loss_pct=100.0 * (frame / solver - 1.0) if steps else 0.0,
+                write_ms=1e3 * t.write / t.frames, write_max_ms=1e3 * t.write_max, startup_ms=1e3 * startup,
+            )
+            walls[writer] = (wall, t)
+            shutil.rmtree(usd.frames_dir, ignore_errors=True)
+        p = costs["process"]
+        wall, t = walls["process"]
         return ExportCost(
-            particles=particle_count,
-            frames=t.frames,
-            copy_ms=1e3 * t.copy / t.frames,
-            write_ms=1e3 * t.write / t.frames,
-            write_max_ms=1e3 * t.write_max,
-            mb_per_frame=t.bytes_written / t.frames / 1e6,
-            wall_ms=1e3 * wall / t.frames,
+            particles=particle_count, frames=t.frames, copy_ms=p.copy_ms, wait_ms=p.wait_ms,
+            stall_max_ms=p.stall_max_ms, write_ms=p.write_ms, write_max_ms=p.write_max_ms,
+            mb_per_frame=t.bytes_written / t.frames / 1e6, wall_ms=1e3 * wall / t.frames, solver_ms=solver,
+            process=p, thread=costs["thread"],
         )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def run(sizes, frames: int = 10, as_json: bool = False, directory=None) -> list[ExportCost]:
+def run(sizes, frames: int = 10, as_json: bool = False, directory=None, *,
+        solver_ns_per_particle: float = 1000.0) -> list[ExportCost]:
     results = []
+    if not as_json:
+        print(f"stand-in solver: {solver_ns_per_particle:g} ns per particle per frame; {os.cpu_count()} CPU cores "
+              "(a writer process takes one of them)", flush=True)
     for n in sizes:
-        r = measure(n, frames, directory)
+        r = measure(n, frames, directory, solver_ns_per_particle=solver_ns_per_particle)
         results.append(r)
         if not as_json:
-            print(
-                f"{r.particles:>9d} particles  copy {r.copy_ms:7.1f} ms/frame (simulation thread)  "
-                f"write {r.write_ms:7.1f} ms/frame (writer thread, max {r.write_max_ms:.1f})  "
-                f"{r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames]",
-                flush=True,
-            )
+            print(f"{r.particles:>9d} particles  solver alone {r.solver_ms:7.1f} ms/frame  "
+                  f"{r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames]", flush=True)
+            for name in ("process", "thread"):
+                c = getattr(r, name)
+                print(f"    {name:7s} writer: simulation thread copy {c.copy_ms:6.1f} + wait {c.wait_ms:6.1f} ms/frame "
+                      f"(longest {c.stall_max_ms:6.1f}), step {c.step_ms:7.1f} ms, frame {c.frame_ms:7.1f} ms "
+                      f"({c.loss_pct:+5.1f} %); writer {c.write_ms:6.1f} ms/frame (max {c.write_max_ms:.1f}), "
+                      f"start-up {c.startup_ms:.0f} ms",
+                      flush=True)
     if as_json:
         print(json.dumps([asdict(r) for r in results], indent=2))
     return results

@@ -258,6 +258,7 @@ class UsdExporter:
         self._error_reported = False
         self._static: _Static | None = None
         self._frames_before = 0  # frames kept from the stage resumed
+        self._frames_handed = 0  # frames handed to the writer by write_frame
         self._first_time: int | None = None
         self._last_time: int | None = None
         self._stride: int | None = None
@@ -376,10 +377,24 @@ class UsdExporter:
             self._take_replies()
             self._raise_writer_error()
         self._last_time = t
+        self._frames_handed += 1
         t3 = time.perf_counter()
         self.timings.copy += (t1 - t0) + (t3 - t2)
         self.timings.wait += t2 - t1
         self.timings.stall_max = max(self.timings.stall_max, t3 - t0)
+
+    def flush(self):
+        """Wait until every frame handed over so far is on disk and named by the root layer (or the writer
+        failed: then raise its error)."""
+        if not self.is_open:
+            return
+        while self.frames_written < self._frames_before + self._frames_handed and self._error is None:
+            try:
+                self._queue.poll(usd_writer.PARENT_CHECK_S)
+            except usd_writer.WriterDied:
+                pass
+            self._take_replies()
+        self._raise_writer_error()
 
     def close(self):
         """Write every frame handed over so far, stop the writer, and raise any error it met."""

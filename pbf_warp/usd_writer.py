@@ -155,7 +155,10 @@ class FrameQueue:
             placed, end = _layout(frame, end)
             slots.append(placed)
         os.ftruncate(self._fd, max(end, 1))
+        if hasattr(os, "posix_fallocate"):  # memory short: an error now, not a SIGBUS at the first copy
+            os.posix_fallocate(self._fd, 0, max(end, 1))
         self._region = _Region(self._fd, end, placed_static, slots)
+        np.frombuffer(self._region.map, np.uint8)[:] = 0  # touch every page once, not during the first frames
         self._layout_msg = ("setup", self._config, end, placed_static, slots, header)
         self._setup_sent = False
         self._free = list(range(self.slot_count))

@@ -41,6 +41,31 @@ def _kill(proc):
     assert proc.returncode == -signal.SIGKILL
 
 
+def _writer_pid(pid: int) -> int:
+    """The USD writer process that process `pid` started (pbf_warp.usd_writer)."""
+    children = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        children += (task / "children").read_text().split()
+    writers = [int(c) for c in children if b"serve_child" in Path(f"/proc/{c}/cmdline").read_bytes()]
+    assert len(writers) == 1, children
+    return writers[0]
+
+
+def _ended(pid: int) -> bool:
+    """The process has exited (a zombie that nobody reaps counts as exited)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+
+
+def _wait_until_ended(pid: int, timeout: float = 120.0):
+    t0 = time.monotonic()
+    while not _ended(pid):
+        assert time.monotonic() - t0 < timeout, f"the writer process {pid} outlived its parent by {timeout} s"
+        time.sleep(0.05)
+
+
 def _check_stage(path: Path, at_least: float, particle_count: int | None = None):
     """The stage opens, names every frame from 0 on, and each of them holds a whole frame."""
     stage = Usd.Stage.Open(str(path))
@@ -66,9 +91,12 @@ def test_sigkill_of_a_real_run_keeps_every_finished_frame(tmp_path):
     )
     try:
         seen = _wait_for_frames(proc, out, 3)
+        writer = _writer_pid(proc.pid)
         time.sleep(np.random.default_rng().uniform(0.0, 0.3))  # somewhere inside a frame
     finally:
         _kill(proc)
+    _check_stage(out, at_least=seen)
+    _wait_until_ended(writer)  # the writer process does not outlive the run
     _, pts, end = _check_stage(out, at_least=seen)
     assert np.asarray(pts.GetPointsAttr().Get(end)).shape[1] == 3
     # nothing of a later frame is named: the last frame named is the last one whose layer is on disk
@@ -98,9 +126,15 @@ def test_sigkill_at_random_moments_of_writing(attempt, tmp_path):
                             stderr=subprocess.PIPE, cwd=tmp_path)
     try:
         seen = _wait_for_frames(proc, out, 1)
+        writer = _writer_pid(proc.pid)
         time.sleep(np.random.default_rng(attempt).uniform(0.05, 0.6))
     finally:
         _kill(proc)
+    # the stage opens at once, while the writer process may still be writing the frames handed to it ...
+    _check_stage(out, at_least=seen, particle_count=n)
+    # ... and it ends by itself, having written them, and nothing half-written is left
+    _wait_until_ended(writer)
+    assert not list(tmp_path.rglob(".tmp-*"))
     _, pts, end = _check_stage(out, at_least=seen, particle_count=n)
     src = SyntheticFrames(n)
     for k in range(end + 1):
