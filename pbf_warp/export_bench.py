@@ -100,12 +100,13 @@ class WriterCost:
     write_ms: float  # in the writer: build, write and rename the layer, rewrite the root
     write_max_ms: float
     startup_ms: float  # open() to the first frame on disk: the writer's start and the static layer, once a run
+    loss_range: tuple = ()  # the loss_pct of the fastest and the slowest round
 
 
 @dataclass
 class ExportCost:
     particles: int
-    frames: int
+    frames: int  # written per run; the per-frame figures are of the frames after the first
     copy_ms: float  # per frame, in the caller's (simulation) thread: the process writer (the default)
     wait_ms: float
     stall_max_ms: float
@@ -146,57 +147,70 @@ def _timed_run(src, frames: int, directory: Path, writer: str | None):
 
 
 def measure(particle_count: int, frames: int = 10, directory: str | Path | None = None, *,
-            solver_ns_per_particle: float = 1000.0) -> ExportCost:
-    """The export cost at this size: the stand-in solver alone, then with the process writer and the thread
-    writer. solver_ns_per_particle: the stand-in solver's frame time per particle [ns] (default 1 us: 100 ms a
-    frame at 100k particles, 1 s at 1M), slower than the writer so that the queue does not fill."""
+            solver_ns_per_particle: float = 1000.0, rounds: int = 3) -> ExportCost:
+    """The export cost at this size: the stand-in solver alone, then with the process writer, then with the
+    thread writer, `rounds` times over (this machine is shared: each round's losses are against that round's
+    solver alone, and the figures are the rounds' medians). solver_ns_per_particle: the stand-in solver's frame
+    time per particle [ns] (default 1 us: 100 ms a frame at 100k particles, 1 s at 1M), slower than the writer
+    so that the queue does not fill."""
+    frames = max(frames, 2)  # the first frame starts the writer; the figures are of the frames after it
     launches = calibrate_launches(particle_count, solver_ns_per_particle * particle_count * 1e-6)
     tmp = Path(tempfile.mkdtemp(prefix="pbf-warp-export-", dir=directory))
+    per_round = {"process": [], "thread": []}
+    solver_ms, mb, walls = [], [], []
     try:
-        off, _, _, _ = _timed_run(StandInSolver(particle_count, launches), frames, tmp, None)
-        solver = 1e3 * float(np.mean(off))
-        costs, walls = {}, {}
-        for writer in ("process", "thread"):
-            steps, usd, wall, startup = _timed_run(StandInSolver(particle_count, launches), frames, tmp, writer)
-            t = usd.timings
-            frame = 1e3 * (sum(steps) + t.copy + t.wait) / t.frames
-            costs[writer] = WriterCost(
-                copy_ms=1e3 * t.copy / t.frames, wait_ms=1e3 * t.wait / t.frames, stall_max_ms=1e3 * t.stall_max,
-                step_ms=1e3 * float(np.mean(steps)) if steps else 0.0, frame_ms=frame,
-                loss_pct=100.0 * (frame / solver - 1.0) if steps else 0.0,
-                write_ms=1e3 * t.write / t.frames, write_max_ms=1e3 * t.write_max, startup_ms=1e3 * startup,
-            )
-            walls[writer] = (wall, t)
-            shutil.rmtree(usd.frames_dir, ignore_errors=True)
-        p = costs["process"]
-        wall, t = walls["process"]
-        return ExportCost(
-            particles=particle_count, frames=t.frames, copy_ms=p.copy_ms, wait_ms=p.wait_ms,
-            stall_max_ms=p.stall_max_ms, write_ms=p.write_ms, write_max_ms=p.write_max_ms,
-            mb_per_frame=t.bytes_written / t.frames / 1e6, wall_ms=1e3 * wall / t.frames, solver_ms=solver,
-            process=p, thread=costs["thread"],
-        )
+        for _ in range(rounds):
+            off, _, _, _ = _timed_run(StandInSolver(particle_count, launches), frames, tmp, None)
+            alone = 1e3 * float(np.mean(off))
+            solver_ms.append(alone)
+            for writer in per_round:
+                steps, usd, wall, startup = _timed_run(StandInSolver(particle_count, launches), frames, tmp, writer)
+                t = usd.timings
+                frame = 1e3 * (sum(steps) + t.copy + t.wait) / t.frames
+                per_round[writer].append(WriterCost(
+                    copy_ms=1e3 * t.copy / t.frames, wait_ms=1e3 * t.wait / t.frames,
+                    stall_max_ms=1e3 * t.stall_max, step_ms=1e3 * float(np.mean(steps)), frame_ms=frame,
+                    loss_pct=100.0 * (frame / alone - 1.0), write_ms=1e3 * t.write / t.frames,
+                    write_max_ms=1e3 * t.write_max, startup_ms=1e3 * startup,
+                ))
+                if writer == "process":
+                    mb.append(t.bytes_written / t.frames / 1e6)
+                    walls.append(1e3 * wall / (t.frames + 1))
+                shutil.rmtree(usd.frames_dir, ignore_errors=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    med = {w: WriterCost(**{f: float(np.median([getattr(c, f) for c in cs])) for f in asdict(cs[0])})
+           for w, cs in per_round.items()}
+    for w, cs in per_round.items():  # the longest stall is the longest of all rounds, not a median
+        med[w].stall_max_ms = max(c.stall_max_ms for c in cs)
+        med[w].write_max_ms = max(c.write_max_ms for c in cs)
+        med[w].loss_range = (min(c.loss_pct for c in cs), max(c.loss_pct for c in cs))
+    p = med["process"]
+    return ExportCost(
+        particles=particle_count, frames=frames, copy_ms=p.copy_ms, wait_ms=p.wait_ms,
+        stall_max_ms=p.stall_max_ms, write_ms=p.write_ms, write_max_ms=p.write_max_ms,
+        mb_per_frame=float(np.median(mb)), wall_ms=float(np.median(walls)), solver_ms=float(np.median(solver_ms)),
+        process=p, thread=med["thread"],
+    )
 
 
 def run(sizes, frames: int = 10, as_json: bool = False, directory=None, *,
-        solver_ns_per_particle: float = 1000.0) -> list[ExportCost]:
+        solver_ns_per_particle: float = 1000.0, rounds: int = 3) -> list[ExportCost]:
     results = []
     if not as_json:
         print(f"stand-in solver: {solver_ns_per_particle:g} ns per particle per frame; {os.cpu_count()} CPU cores "
-              "(a writer process takes one of them)", flush=True)
+              f"(a writer process takes one of them); medians of {rounds} rounds", flush=True)
     for n in sizes:
-        r = measure(n, frames, directory, solver_ns_per_particle=solver_ns_per_particle)
+        r = measure(n, frames, directory, solver_ns_per_particle=solver_ns_per_particle, rounds=rounds)
         results.append(r)
         if not as_json:
             print(f"{r.particles:>9d} particles  solver alone {r.solver_ms:7.1f} ms/frame  "
-                  f"{r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames]", flush=True)
+                  f"{r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames a run]", flush=True)
             for name in ("process", "thread"):
                 c = getattr(r, name)
                 print(f"    {name:7s} writer: simulation thread copy {c.copy_ms:6.1f} + wait {c.wait_ms:6.1f} ms/frame "
                       f"(longest {c.stall_max_ms:6.1f}), step {c.step_ms:7.1f} ms, frame {c.frame_ms:7.1f} ms "
-                      f"({c.loss_pct:+5.1f} %); writer {c.write_ms:6.1f} ms/frame (max {c.write_max_ms:.1f}), "
+                      f"({c.loss_pct:+5.1f} %, rounds {c.loss_range[0]:+.0f} to {c.loss_range[1]:+.0f} %); writer {c.write_ms:6.1f} ms/frame (max {c.write_max_ms:.1f}), "
                       f"start-up {c.startup_ms:.0f} ms",
                       flush=True)
     if as_json:
