@@ -59,26 +59,38 @@ class SyntheticFrames:
         return np.zeros(len(self._x), np.int32)
 
 
-class StandInSolver(SyntheticFrames):
-    """SyntheticFrames whose step() also does a solver's share of work: `launches` passes of numpy arithmetic over
-    the particle arrays. Like Warp's CPU kernels (ctypes calls), each pass releases the GIL while it computes and
-    needs it back between passes, so a writer that holds the GIL delays it, and a writer process competes with it
-    only for the CPU cores."""
+SOLVER_CPU = "cpu"
+SOLVER_DEVICE = "device"
+LAUNCH_WAIT_S = 1e-3  # one launch of the "device" stand-in: a wait without the GIL [s]
 
-    def __init__(self, particle_count: int, launches: int, **kw):
+
+class StandInSolver(SyntheticFrames):
+    """SyntheticFrames whose step() also does a solver's share of work, as `launches` calls that release the GIL
+    while they run and need it back after each, as Warp's launches do (ctypes calls).
+
+    kind "cpu": passes of numpy arithmetic over the particle arrays, like CPU kernels: they need a core, so a
+    writer process competes with them for the cores, and a writer that holds the GIL delays them.
+    kind "device": waits of LAUNCH_WAIT_S, like a thread that launches device work and waits for it: no core is
+    needed, so all that can slow it is the GIL (a writer thread) and write_frame itself."""
+
+    def __init__(self, particle_count: int, launches: int, kind: str = SOLVER_CPU, **kw):
         super().__init__(particle_count, **kw)
         self.launches = int(launches)
+        self.kind = kind
         self._scratch = np.empty_like(self._x)
 
     def step(self):
         for _ in range(self.launches):
-            np.multiply(self._x, np.float32(1.0000001), out=self._scratch)
+            if self.kind == SOLVER_CPU:
+                np.multiply(self._x, np.float32(1.0000001), out=self._scratch)
+            else:
+                time.sleep(LAUNCH_WAIT_S)
         super().step()
 
 
-def calibrate_launches(particle_count: int, solver_ms: float) -> int:
-    """How many StandInSolver passes take `solver_ms` [ms] at this size on this machine (best of 5 timings)."""
-    probe = StandInSolver(particle_count, 20)
+def calibrate_launches(particle_count: int, solver_ms: float, kind: str = SOLVER_CPU) -> int:
+    """How many StandInSolver launches take `solver_ms` [ms] at this size on this machine (best of 5 timings)."""
+    probe = StandInSolver(particle_count, 20, kind)
     best = np.inf
     for _ in range(5):
         t0 = time.perf_counter()
@@ -107,16 +119,15 @@ class WriterCost:
 class ExportCost:
     particles: int
     frames: int  # written per run; the per-frame figures are of the frames after the first
-    copy_ms: float  # per frame, in the caller's (simulation) thread: the process writer (the default)
+    copy_ms: float  # per frame, in the caller's (simulation) thread: the process writer (the default), cpu solver
     wait_ms: float
     stall_max_ms: float
     write_ms: float  # per frame, in the writer process
     write_max_ms: float
     mb_per_frame: float
     wall_ms: float  # per frame, end to end (including the writer finishing the last frames on close)
-    solver_ms: float  # the stand-in solver's frame alone, export off
-    process: WriterCost
-    thread: WriterCost
+    solver_ms: dict  # {kind: the stand-in solver's frame alone, export off [ms]}
+    writers: dict  # {kind: {"process": WriterCost, "thread": WriterCost}}
 
 
 def _timed_run(src, frames: int, directory: Path, writer: str | None):
@@ -146,51 +157,59 @@ def _timed_run(src, frames: int, directory: Path, writer: str | None):
     return steps, usd, time.perf_counter() - t0, startup
 
 
+def _median_cost(costs: list[WriterCost]) -> WriterCost:
+    fields = [f for f in asdict(costs[0]) if f != "loss_range"]
+    m = WriterCost(**{f: float(np.median([getattr(c, f) for c in costs])) for f in fields})
+    m.stall_max_ms = max(c.stall_max_ms for c in costs)  # the longest of all rounds, not a median
+    m.write_max_ms = max(c.write_max_ms for c in costs)
+    m.loss_range = (min(c.loss_pct for c in costs), max(c.loss_pct for c in costs))
+    return m
+
+
 def measure(particle_count: int, frames: int = 10, directory: str | Path | None = None, *,
-            solver_ns_per_particle: float = 1000.0, rounds: int = 3) -> ExportCost:
-    """The export cost at this size: the stand-in solver alone, then with the process writer, then with the
-    thread writer, `rounds` times over (this machine is shared: each round's losses are against that round's
-    solver alone, and the figures are the rounds' medians). solver_ns_per_particle: the stand-in solver's frame
-    time per particle [ns] (default 1 us: 100 ms a frame at 100k particles, 1 s at 1M), slower than the writer
-    so that the queue does not fill."""
+            solver_ns_per_particle: float = 1000.0, rounds: int = 3,
+            kinds=(SOLVER_CPU, SOLVER_DEVICE)) -> ExportCost:
+    """The export cost at this size, for each kind of stand-in solver: the solver alone, then with the process
+    writer, then with the thread writer, `rounds` times over (this machine is shared: each round's losses are
+    against that round's solver alone, and the figures are the rounds' medians). solver_ns_per_particle: the
+    stand-in solver's frame time per particle [ns] (default 1 us: 100 ms a frame at 100k particles, 1 s at 1M),
+    slower than the writer so that the queue does not fill."""
     frames = max(frames, 2)  # the first frame starts the writer; the figures are of the frames after it
-    launches = calibrate_launches(particle_count, solver_ns_per_particle * particle_count * 1e-6)
     tmp = Path(tempfile.mkdtemp(prefix="pbf-warp-export-", dir=directory))
-    per_round = {"process": [], "thread": []}
-    solver_ms, mb, walls = [], [], []
+    solver_ms, writers, mb, walls = {}, {}, [], []
     try:
-        for _ in range(rounds):
-            off, _, _, _ = _timed_run(StandInSolver(particle_count, launches), frames, tmp, None)
-            alone = 1e3 * float(np.mean(off))
-            solver_ms.append(alone)
-            for writer in per_round:
-                steps, usd, wall, startup = _timed_run(StandInSolver(particle_count, launches), frames, tmp, writer)
-                t = usd.timings
-                frame = 1e3 * (sum(steps) + t.copy + t.wait) / t.frames
-                per_round[writer].append(WriterCost(
-                    copy_ms=1e3 * t.copy / t.frames, wait_ms=1e3 * t.wait / t.frames,
-                    stall_max_ms=1e3 * t.stall_max, step_ms=1e3 * float(np.mean(steps)), frame_ms=frame,
-                    loss_pct=100.0 * (frame / alone - 1.0), write_ms=1e3 * t.write / t.frames,
-                    write_max_ms=1e3 * t.write_max, startup_ms=1e3 * startup,
-                ))
-                if writer == "process":
-                    mb.append(t.bytes_written / t.frames / 1e6)
-                    walls.append(1e3 * wall / (t.frames + 1))
-                shutil.rmtree(usd.frames_dir, ignore_errors=True)
+        for kind in kinds:
+            launches = calibrate_launches(particle_count, solver_ns_per_particle * particle_count * 1e-6, kind)
+            per_round = {"process": [], "thread": []}
+            alone_ms = []
+            for _ in range(rounds):
+                off, _, _, _ = _timed_run(StandInSolver(particle_count, launches, kind), frames, tmp, None)
+                alone = 1e3 * float(np.mean(off))
+                alone_ms.append(alone)
+                for writer in per_round:
+                    steps, usd, wall, startup = _timed_run(StandInSolver(particle_count, launches, kind), frames,
+                                                           tmp, writer)
+                    t = usd.timings
+                    frame = 1e3 * (sum(steps) + t.copy + t.wait) / t.frames
+                    per_round[writer].append(WriterCost(
+                        copy_ms=1e3 * t.copy / t.frames, wait_ms=1e3 * t.wait / t.frames,
+                        stall_max_ms=1e3 * t.stall_max, step_ms=1e3 * float(np.mean(steps)), frame_ms=frame,
+                        loss_pct=100.0 * (frame / alone - 1.0), write_ms=1e3 * t.write / t.frames,
+                        write_max_ms=1e3 * t.write_max, startup_ms=1e3 * startup,
+                    ))
+                    if writer == "process":
+                        mb.append(t.bytes_written / t.frames / 1e6)
+                        walls.append(1e3 * wall / (t.frames + 1))
+                    shutil.rmtree(usd.frames_dir, ignore_errors=True)
+            solver_ms[kind] = float(np.median(alone_ms))
+            writers[kind] = {w: _median_cost(cs) for w, cs in per_round.items()}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    med = {w: WriterCost(**{f: float(np.median([getattr(c, f) for c in cs])) for f in asdict(cs[0])})
-           for w, cs in per_round.items()}
-    for w, cs in per_round.items():  # the longest stall is the longest of all rounds, not a median
-        med[w].stall_max_ms = max(c.stall_max_ms for c in cs)
-        med[w].write_max_ms = max(c.write_max_ms for c in cs)
-        med[w].loss_range = (min(c.loss_pct for c in cs), max(c.loss_pct for c in cs))
-    p = med["process"]
+    p = writers[kinds[0]]["process"]
     return ExportCost(
         particles=particle_count, frames=frames, copy_ms=p.copy_ms, wait_ms=p.wait_ms,
         stall_max_ms=p.stall_max_ms, write_ms=p.write_ms, write_max_ms=p.write_max_ms,
-        mb_per_frame=float(np.median(mb)), wall_ms=float(np.median(walls)), solver_ms=float(np.median(solver_ms)),
-        process=p, thread=med["thread"],
+        mb_per_frame=float(np.median(mb)), wall_ms=float(np.median(walls)), solver_ms=solver_ms, writers=writers,
     )
 
 
@@ -204,15 +223,15 @@ def run(sizes, frames: int = 10, as_json: bool = False, directory=None, *,
         r = measure(n, frames, directory, solver_ns_per_particle=solver_ns_per_particle, rounds=rounds)
         results.append(r)
         if not as_json:
-            print(f"{r.particles:>9d} particles  solver alone {r.solver_ms:7.1f} ms/frame  "
-                  f"{r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames a run]", flush=True)
-            for name in ("process", "thread"):
-                c = getattr(r, name)
-                print(f"    {name:7s} writer: simulation thread copy {c.copy_ms:6.1f} + wait {c.wait_ms:6.1f} ms/frame "
-                      f"(longest {c.stall_max_ms:6.1f}), step {c.step_ms:7.1f} ms, frame {c.frame_ms:7.1f} ms "
-                      f"({c.loss_pct:+5.1f} %, rounds {c.loss_range[0]:+.0f} to {c.loss_range[1]:+.0f} %); writer {c.write_ms:6.1f} ms/frame (max {c.write_max_ms:.1f}), "
-                      f"start-up {c.startup_ms:.0f} ms",
-                      flush=True)
+            print(f"{r.particles:>9d} particles  {r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames a run]", flush=True)
+            for kind, by_writer in r.writers.items():
+                print(f"  {kind} stand-in solver alone {r.solver_ms[kind]:7.1f} ms/frame", flush=True)
+                for name, c in by_writer.items():
+                    print(f"    {name:7s} writer: simulation thread copy {c.copy_ms:6.1f} + wait {c.wait_ms:5.1f} "
+                          f"ms/frame (longest {c.stall_max_ms:6.1f}), step {c.step_ms:7.1f}, frame {c.frame_ms:7.1f} "
+                          f"ms ({c.loss_pct:+5.1f} %, rounds {c.loss_range[0]:+.0f} to {c.loss_range[1]:+.0f} %); "
+                          f"writer {c.write_ms:6.1f} ms/frame (max {c.write_max_ms:.0f}), start-up {c.startup_ms:.0f} ms",
+                          flush=True)
     if as_json:
         print(json.dumps([asdict(r) for r in results], indent=2))
     return results
