@@ -209,8 +209,8 @@ class Simulator:
         """Run `frames` frames (default: the scene's), writing every frame to a USD stage if `output` is given.
 
         The stage (see ``UsdExporter``) holds the state the run starts from at time code ``sim.frame`` and every
-        later frame at its own frame number. Its layers are written by a thread while the next frames are
-        simulated; if the run is interrupted or fails, every frame finished before that is kept.
+        later frame at its own frame number. Its layers are written by a writer process while the next frames
+        are simulated; if the run is interrupted or fails, every frame finished before that is kept.
 
         resume: continue the stage already at `output` (its frames up to ``sim.frame`` are kept, later ones
         replaced) instead of starting a new one. stop: a callable checked after every frame; when it returns

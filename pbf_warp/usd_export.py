@@ -41,11 +41,14 @@ names frames by a clip template that ends at the last finished frame, so a proce
 small size however long the run, so rewriting it each frame costs the same at frame 10 and at frame 10,000.
 Files are not fsynced: this covers the process dying, not the machine losing power.
 
-**Bounded memory, overlapped with the simulation.** ``write_frame`` takes numpy copies of the simulator's
-arrays between frames and puts them on a queue of ``queue_size`` frames; a writer thread builds and writes the
-layers while the simulation goes on. When the writer falls behind, ``write_frame`` waits for a free slot, so
-at most ``queue_size`` + 2 frames are held in memory (the queue, the one being written, the one waiting to
-go in), and nothing of a frame is kept once it is on disk.
+**Bounded memory, apart from the simulation.** ``write_frame`` reads the simulator's arrays between frames and
+copies them into one of ``queue_size`` slots of shared memory; a writer process (``pbf_warp.usd_writer``) builds
+the frame's layer from the slot, hands the slot back, and writes the layer and the root, so that OpenUSD, which
+holds the GIL of the process it runs in while it serialises a layer, never holds the simulation's. When the
+writer falls behind, ``write_frame`` waits for a free slot, so a run of any length holds the slots, the frame
+being written and the copies being read, and nothing of a frame once it is on disk. The writer process ends when
+the exporter closes, and also when the simulation process dies, however it dies: it then writes every frame that
+had been handed to it and exits. ``writer="thread"`` runs the same writer in a thread of this process instead.
 
 ``flatten(src, dst)`` composes such a stage into one self-contained ``.usdc`` with ordinary time samples, for
 applications that handle value clips poorly (that needs the whole animation in memory at once).
@@ -215,6 +218,7 @@ class ExportTimings:
 
 WRITER_PROCESS = "process"
 WRITER_THREAD = "thread"
+DEFAULT_WRITER = WRITER_PROCESS  # what UsdExporter(writer=None) uses
 
 
 class UsdExporter:
@@ -228,20 +232,22 @@ class UsdExporter:
 
     path: the root layer (``.usd``, ``.usda`` or ``.usdc``); an existing stage there is replaced. fps: frames
     per second, also the stage's time codes per second. queue_size: frames that may wait for the writer.
-    writer: ``"process"`` (default), a writer process of its own, so that USD's work never holds this process's
-    GIL; or ``"thread"``, a thread of this process (for embedded Pythons that cannot start a child: there the
-    simulation thread waits while USD serialises a layer). Both run the same code (``pbf_warp.usd_writer``).
+    writer: ``"process"`` (the default, ``DEFAULT_WRITER``), a writer process of its own, so that USD's work never
+    holds this process's GIL; or ``"thread"``, a thread of this process (for embedded Pythons that cannot start a
+    child: there the simulation thread waits while USD serialises a layer). Both run the same code
+    (``pbf_warp.usd_writer`` and ``_StageWriter``).
 
     Frame k is written at time code k (``sim.frame``). Time codes must be integers that grow by a constant
     stride. The particle set (count, order, materials) must not change during a run. Leaving the ``with``
     block — also by an exception or Ctrl-C — writes every frame already handed to ``write_frame``.
     """
 
-    def __init__(self, path: str | Path, fps: float = 60.0, *, queue_size: int = 4, writer: str = WRITER_PROCESS):
+    def __init__(self, path: str | Path, fps: float = 60.0, *, queue_size: int = 4, writer: str | None = None):
         if not fps > 0:
             raise ValueError(f"fps must be positive, got {fps}")
         if queue_size < 1:
             raise ValueError(f"queue_size must be at least 1, got {queue_size}")
+        writer = DEFAULT_WRITER if writer is None else writer
         if writer not in (WRITER_PROCESS, WRITER_THREAD):
             raise ValueError(f"writer {writer!r}: expected {WRITER_PROCESS!r} or {WRITER_THREAD!r}")
         self.path = Path(path)

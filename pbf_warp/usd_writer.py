@@ -29,6 +29,7 @@ small picklable result for the ``done`` reply, and ``close()``.
 from __future__ import annotations
 
 import importlib
+import json
 import mmap
 import os
 import pickle
@@ -92,11 +93,13 @@ class _Region:
 
 def _bootstrap_code() -> str:
     # the writer process mounts the pbf_warp package bare (no __init__, so no Warp) and runs serve_child
+    # and finds modules where its parent does (its sys.path, as multiprocessing's spawn gives a child)
     return (
-        "import sys, types\n"
+        "import json, sys, types\n"
+        "sys.path[:] = json.loads(sys.argv[2])\n"
         "pkg = types.ModuleType('pbf_warp'); pkg.__path__ = [sys.argv[1]]; sys.modules['pbf_warp'] = pkg\n"
         "from pbf_warp.usd_writer import serve_child\n"
-        "serve_child(sys.argv[2:])\n"
+        "serve_child(sys.argv[3:])\n"
     )
 
 
@@ -128,8 +131,8 @@ class FrameQueue:
             pkg_dir = os.path.dirname(os.path.abspath(__file__))
             try:
                 self.proc = subprocess.Popen(
-                    [sys.executable, "-c", _bootstrap_code(), pkg_dir, str(r1), str(w2), str(self._fd),
-                     str(os.getpid()), handler],
+                    [sys.executable, "-c", _bootstrap_code(), pkg_dir, json.dumps(sys.path), str(r1), str(w2),
+                     str(self._fd), str(os.getpid()), handler],
                     pass_fds=(r1, w2, self._fd), stdin=subprocess.DEVNULL, start_new_session=True,
                 )
             finally:
