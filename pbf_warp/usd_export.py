@@ -764,10 +764,11 @@ def _define_container(stage: Usd.Stage, lower, upper, material):
     lo, hi = np.asarray(lower, float), np.asarray(upper, float)
     corners = np.array([[(hi if (i >> a) & 1 else lo)[a] for a in range(3)] for i in range(8)])
     center = 0.5 * (lo + hi)
-    faces = []
+    faces, normals = [], []
     for axis in range(3):
         u, w = [a for a in range(3) if a != axis]
         for side in (0, 1):
+            normals.append(Gf.Vec3f(*[(1.0 - 2.0 * side) if a == axis else 0.0 for a in range(3)]))  # inward
             # corner index bits: x = bit 0, y = bit 1, z = bit 2; walk the face's square in order
             quad = [(side << axis) | (bu << u) | (bw << w) for bu, bw in ((0, 0), (1, 0), (1, 1), (0, 1))]
             p = corners[quad]
@@ -780,6 +781,8 @@ def _define_container(stage: Usd.Stage, lower, upper, material):
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray([4] * 6))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(faces))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    mesh.CreateNormalsAttr(Vt.Vec3fArray(normals))  # one per face: a flat box (Omniverse's validator asks for them)
+    mesh.SetNormalsInterpolation(UsdGeom.Tokens.uniform)
     mesh.CreateDoubleSidedAttr(False)
     mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
     mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(*CONTAINER_COLOR)]))

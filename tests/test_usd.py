@@ -169,10 +169,13 @@ def test_container_and_colliders_are_geometry(run):
     p = np.asarray(container.GetPointsAttr().Get(), dtype=np.float64)
     idx = np.asarray(container.GetFaceVertexIndicesAttr().Get()).reshape(6, 4)
     center = 0.5 * (np.array(d.lower) + np.array(d.upper))
-    for quad in idx:
+    normals = np.asarray(container.GetNormalsAttr().Get())
+    assert container.GetNormalsInterpolation() == UsdGeom.Tokens.uniform and len(normals) == len(idx)
+    for quad, n in zip(idx, normals):
         q = p[quad]
         normal = np.cross(q[1] - q[0], q[2] - q[1])
         assert np.dot(normal, center - q.mean(0)) > 0
+        np.testing.assert_allclose(n, normal / np.linalg.norm(normal), atol=1e-6)  # the authored normal agrees
     box, sphere = sim.scene.colliders
     assert stage.GetPrimAtPath("/World/Colliders/Box_0").IsA(UsdGeom.Cube)
     np.testing.assert_allclose(bound("/World/Colliders/Box_0"), [box.lower, box.upper], atol=1e-6)
