@@ -356,7 +356,7 @@ class UsdExporter:
         bodies = None
         if self._static.body_count:
             bodies = tuple(np.asarray(a, dtype=np.float32) for a in sim.body_transforms())
-        elif len(x) != self._static.particle_count:
+        if len(x) != self._static.particle_count:
             raise ValueError(
                 f"particle count changed from {self._static.particle_count} to {len(x)}: "
                 "a UsdExporter writes one fixed particle set per stage"
