@@ -142,16 +142,18 @@ def test_sigkill_at_random_moments_of_writing(attempt, tmp_path):
         src.step()
 
 
-def test_ctrl_c_writes_the_frames_handed_over_and_exits_130(tmp_path):
+@pytest.mark.parametrize("to", ["process", "group"])
+def test_ctrl_c_writes_the_frames_handed_over_and_exits_130(to, tmp_path):
+    # "group": as a terminal's Ctrl-C, to every process of the run's process group
     out = tmp_path / "interrupted.usd"
     proc = subprocess.Popen(
         [SCRIPT, "run", "dam_break", "--frames", "100000", "--set", "particles.radius=0.01", "--out", str(out),
          "--quiet"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path, start_new_session=True,
     )
     try:
         seen = _wait_for_frames(proc, out, 2)
-        os.kill(proc.pid, signal.SIGINT)
+        (os.kill if to == "process" else os.killpg)(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:

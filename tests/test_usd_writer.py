@@ -8,6 +8,7 @@ module must stay importable without pxr or Warp (the writer mounts the pbf_warp 
 import ctypes
 import os
 import shlex
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,7 @@ class HoldTheGil:
             f, h, g = (shlex.quote(p) for p in (self.fifo, self.holding, self.got))
             self.libc.system(f"touch {h} && timeout {HOLD_S} head -c 1 {f} > {g}".encode())
             got_through = os.path.getsize(self.got) == 1
-        return header, x0, got_through
+        return header, x0, got_through, "warp" in sys.modules
 
     def close(self):
         pass
@@ -76,3 +77,5 @@ def test_the_simulation_side_keeps_copying_while_the_writer_holds_the_gil(mode, 
     # a process writer holds its own GIL: this process got through while it was held. A thread shares this
     # process's GIL: nothing here ran until the writer let go (the stall the process writer removes)
     assert done[0][2] is (mode == "process")
+    if mode == "process":
+        assert not done[0][3]  # the writer process did not import Warp (no CUDA context of its own on a GPU machine)
