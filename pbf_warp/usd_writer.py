@@ -16,12 +16,15 @@ simulation process dies, however it dies (SIGKILL included): its end of the pipe
 last message that was sent whole, and it checks its parent's pid once a second besides. It writes every frame
 that was submitted before that and then exits; a frame whose copy the kill interrupted was never submitted.
 The shared region is an anonymous memory file (``memfd``) that both processes map, so it is freed when the
-last of them exits: a kill leaves nothing behind in /dev/shm.
+last of them exits: a kill leaves nothing behind in /dev/shm. (multiprocessing's "spawn" would start a fresh
+Python too, but it imports the caller's ``__main__`` again in the child, which runs a user's script without an
+``if __name__ == "__main__"`` guard a second time; this child runs only the writer's code.)
 
 ``mode="thread"``: the same writer loop in a thread of this process (for embedded Pythons whose
 ``sys.executable`` cannot start a child, e.g. inside Blender); it shares the GIL with the simulation.
 
-The handler (``"module:factory"``) is built in the writer as ``factory(config, static_views)`` and must offer
+The handler (``"module:factory"``) is built in the writer as ``factory(config, static_views, header)`` (the
+``set_up`` arguments) and must offer
 ``frame(header, views, release)``, which calls ``release()`` once it no longer reads the views and returns a
 small picklable result for the ``done`` reply, and ``close()``.
 """
