@@ -138,6 +138,12 @@ class FrameQueue:
                      str(self._fd), str(os.getpid()), handler],
                     pass_fds=(r1, w2, self._fd), stdin=subprocess.DEVNULL, start_new_session=True,
                 )
+            except OSError as e:
+                self._send.close()
+                self._recv.close()
+                os.close(self._fd)
+                raise OSError(e.errno, f"cannot start the writer process with {sys.executable!r} ({e.strerror}); "
+                              "UsdExporter(..., writer='thread') needs none") from None
             finally:
                 os.close(r1)
                 os.close(w2)
