@@ -1,14 +1,18 @@
-"""The cost of USD export per frame, measured with synthetic frames (no simulation): ``pbf-warp bench --export``.
+"""The cost of USD export per frame, measured with synthetic frames: ``pbf-warp bench --export``.
 
 A stand-in for a Simulator hands the exporter N particles whose positions, velocities and densities change every
-frame (so nothing can be cached or compressed away between frames). Reported per frame: the time the caller's
-thread spends copying the arrays (what the simulation pays), the time the writer thread spends building,
-writing and renaming the layers (what overlaps the simulation), and the bytes written.
+frame (so nothing can be cached or compressed away between frames), and its step() does a fixed amount of
+GIL-releasing numpy work, as a CPU solver's kernel launches do. Each size runs three times: export off, with the
+writer process (the default) and with the writer thread. Reported per frame: what the simulation thread pays in
+``write_frame`` (copying the arrays into a queue slot, and waiting for a free slot), how much longer its steps
+take (a writer that holds the GIL, or takes a CPU core, delays them), the frame time against the solver alone,
+the writer's own time (building, writing and renaming the layers) and the bytes written.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -55,56 +59,179 @@ class SyntheticFrames:
         return np.zeros(len(self._x), np.int32)
 
 
+SOLVER_CPU = "cpu"
+SOLVER_DEVICE = "device"
+LAUNCH_WAIT_S = 1e-3  # one launch of the "device" stand-in: a wait without the GIL [s]
+
+
+class StandInSolver(SyntheticFrames):
+    """SyntheticFrames whose step() also does a solver's share of work, as `launches` calls that release the GIL
+    while they run and need it back after each, as Warp's launches do (ctypes calls).
+
+    kind "cpu": passes of numpy arithmetic over the particle arrays, like CPU kernels: they need a core, so a
+    writer process competes with them for the cores, and a writer that holds the GIL delays them.
+    kind "device": waits of LAUNCH_WAIT_S, like a thread that launches device work and waits for it: no core is
+    needed, so all that can slow it is the GIL (a writer thread) and write_frame itself."""
+
+    def __init__(self, particle_count: int, launches: int, kind: str = SOLVER_CPU, **kw):
+        super().__init__(particle_count, **kw)
+        self.launches = int(launches)
+        self.kind = kind
+        self._scratch = np.empty_like(self._x)
+
+    def step(self):
+        for _ in range(self.launches):
+            if self.kind == SOLVER_CPU:
+                np.multiply(self._x, np.float32(1.0000001), out=self._scratch)
+            else:
+                time.sleep(LAUNCH_WAIT_S)
+        super().step()
+
+
+def calibrate_launches(particle_count: int, solver_ms: float, kind: str = SOLVER_CPU) -> int:
+    """How many StandInSolver launches take `solver_ms` [ms] at this size on this machine (best of 5 timings)."""
+    probe = StandInSolver(particle_count, 20, kind)
+    best = np.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        probe.step()
+        best = min(best, (time.perf_counter() - t0) / 20)
+    return max(1, round(solver_ms * 1e-3 / best))
+
+
+@dataclass
+class WriterCost:
+    """What the simulation thread pays per frame with one kind of writer [ms], over the frames of a run."""
+
+    copy_ms: float  # in write_frame: reading the arrays and copying them into a queue slot
+    wait_ms: float  # in write_frame: waiting for a free slot (the writer fell behind)
+    stall_max_ms: float  # the longest write_frame
+    step_ms: float  # the stand-in solver's step, mean: it grows when the writer takes the GIL or a core from it
+    frame_ms: float  # step + write_frame, mean: the simulation's frame time with export on
+    loss_pct: float  # frame_ms against the solver alone
+    write_ms: float  # in the writer: build, write and rename the layer, rewrite the root
+    write_max_ms: float
+    startup_ms: float  # open() to the first frame on disk: the writer's start and the static layer, once a run
+    loss_range: tuple = ()  # the loss_pct of the fastest and the slowest round
+
+
 @dataclass
 class ExportCost:
     particles: int
-    frames: int
-    copy_ms: float  # per frame, in the caller's (simulation) thread
-    write_ms: float  # per frame, in the writer thread
+    frames: int  # written per run; the per-frame figures are of the frames after the first
+    copy_ms: float  # per frame, in the caller's (simulation) thread: the process writer (the default), cpu solver
+    wait_ms: float
+    stall_max_ms: float
+    write_ms: float  # per frame, in the writer process
     write_max_ms: float
     mb_per_frame: float
-    wall_ms: float  # per frame, end to end with the writer as the bottleneck
+    wall_ms: float  # per frame, end to end (including the writer finishing the last frames on close)
+    solver_ms: dict  # {kind: the stand-in solver's frame alone, export off [ms]}
+    writers: dict  # {kind: {"process": WriterCost, "thread": WriterCost}}
 
 
-def measure(particle_count: int, frames: int = 10, directory: str | Path | None = None) -> ExportCost:
+def _timed_run(src, frames: int, directory: Path, writer: str | None):
+    """frames frames of src, written by `writer` ("process", "thread" or None: export off): the step times [s],
+    the exporter, the wall time [s] and the time to the first frame on disk [s] (the writer's start-up). The
+    first frame is waited for, so the frames after it show the steady state."""
     from .usd_export import UsdExporter
 
-    src = SyntheticFrames(particle_count)
-    tmp = Path(tempfile.mkdtemp(prefix="pbf-warp-export-", dir=directory))
-    try:
-        t0 = time.perf_counter()
-        with UsdExporter(tmp / "bench.usd", fps=60) as usd:
+    steps = []
+    t0 = time.perf_counter()
+    if writer is None:
+        for _ in range(frames):
+            t = time.perf_counter()
+            src.step()
+            steps.append(time.perf_counter() - t)
+        return steps, None, time.perf_counter() - t0, 0.0
+    with UsdExporter(directory / f"{writer}.usd", fps=60, writer=writer) as usd:
+        usd.write_frame(src)
+        usd.flush()  # the writer's start and the static layer: once per run, not per frame
+        startup = time.perf_counter() - t0
+        usd.timings = type(usd.timings)()  # count the frames after it
+        for _ in range(frames - 1):
+            t = time.perf_counter()
+            src.step()
+            steps.append(time.perf_counter() - t)
             usd.write_frame(src)
-            for _ in range(frames - 1):
-                src.step()
-                usd.write_frame(src)
-        wall = time.perf_counter() - t0
-        t = usd.timings
-        return ExportCost(
-            particles=particle_count,
-            frames=t.frames,
-            copy_ms=1e3 * t.copy / t.frames,
-            write_ms=1e3 * t.write / t.frames,
-            write_max_ms=1e3 * t.write_max,
-            mb_per_frame=t.bytes_written / t.frames / 1e6,
-            wall_ms=1e3 * wall / t.frames,
-        )
+    return steps, usd, time.perf_counter() - t0, startup
+
+
+def _median_cost(costs: list[WriterCost]) -> WriterCost:
+    fields = [f for f in asdict(costs[0]) if f != "loss_range"]
+    m = WriterCost(**{f: float(np.median([getattr(c, f) for c in costs])) for f in fields})
+    m.stall_max_ms = max(c.stall_max_ms for c in costs)  # the longest of all rounds, not a median
+    m.write_max_ms = max(c.write_max_ms for c in costs)
+    m.loss_range = (min(c.loss_pct for c in costs), max(c.loss_pct for c in costs))
+    return m
+
+
+def measure(particle_count: int, frames: int = 10, directory: str | Path | None = None, *,
+            solver_ns_per_particle: float = 1000.0, rounds: int = 3,
+            kinds=(SOLVER_CPU, SOLVER_DEVICE)) -> ExportCost:
+    """The export cost at this size, for each kind of stand-in solver: the solver alone, then with the process
+    writer, then with the thread writer, `rounds` times over (this machine is shared: each round's losses are
+    against that round's solver alone, and the figures are the rounds' medians). solver_ns_per_particle: the
+    stand-in solver's frame time per particle [ns] (default 1 us: 100 ms a frame at 100k particles, 1 s at 1M),
+    slower than the writer so that the queue does not fill."""
+    frames = max(frames, 2)  # the first frame starts the writer; the figures are of the frames after it
+    tmp = Path(tempfile.mkdtemp(prefix="pbf-warp-export-", dir=directory))
+    solver_ms, writers, mb, walls = {}, {}, [], []
+    try:
+        for kind in kinds:
+            launches = calibrate_launches(particle_count, solver_ns_per_particle * particle_count * 1e-6, kind)
+            per_round = {"process": [], "thread": []}
+            alone_ms = []
+            for _ in range(rounds):
+                off, _, _, _ = _timed_run(StandInSolver(particle_count, launches, kind), frames, tmp, None)
+                alone = 1e3 * float(np.mean(off))
+                alone_ms.append(alone)
+                for writer in per_round:
+                    steps, usd, wall, startup = _timed_run(StandInSolver(particle_count, launches, kind), frames,
+                                                           tmp, writer)
+                    t = usd.timings
+                    frame = 1e3 * (sum(steps) + t.copy + t.wait) / t.frames
+                    per_round[writer].append(WriterCost(
+                        copy_ms=1e3 * t.copy / t.frames, wait_ms=1e3 * t.wait / t.frames,
+                        stall_max_ms=1e3 * t.stall_max, step_ms=1e3 * float(np.mean(steps)), frame_ms=frame,
+                        loss_pct=100.0 * (frame / alone - 1.0), write_ms=1e3 * t.write / t.frames,
+                        write_max_ms=1e3 * t.write_max, startup_ms=1e3 * startup,
+                    ))
+                    if writer == "process":
+                        mb.append(t.bytes_written / t.frames / 1e6)
+                        walls.append(1e3 * wall / (t.frames + 1))
+                    shutil.rmtree(usd.frames_dir, ignore_errors=True)
+            solver_ms[kind] = float(np.median(alone_ms))
+            writers[kind] = {w: _median_cost(cs) for w, cs in per_round.items()}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    p = writers[kinds[0]]["process"]
+    return ExportCost(
+        particles=particle_count, frames=frames, copy_ms=p.copy_ms, wait_ms=p.wait_ms,
+        stall_max_ms=p.stall_max_ms, write_ms=p.write_ms, write_max_ms=p.write_max_ms,
+        mb_per_frame=float(np.median(mb)), wall_ms=float(np.median(walls)), solver_ms=solver_ms, writers=writers,
+    )
 
 
-def run(sizes, frames: int = 10, as_json: bool = False, directory=None) -> list[ExportCost]:
+def run(sizes, frames: int = 10, as_json: bool = False, directory=None, *,
+        solver_ns_per_particle: float = 1000.0, rounds: int = 3) -> list[ExportCost]:
     results = []
+    if not as_json:
+        print(f"stand-in solver: {solver_ns_per_particle:g} ns per particle per frame; {os.cpu_count()} CPU cores "
+              f"(a writer process takes one of them); medians of {rounds} rounds", flush=True)
     for n in sizes:
-        r = measure(n, frames, directory)
+        r = measure(n, frames, directory, solver_ns_per_particle=solver_ns_per_particle, rounds=rounds)
         results.append(r)
         if not as_json:
-            print(
-                f"{r.particles:>9d} particles  copy {r.copy_ms:7.1f} ms/frame (simulation thread)  "
-                f"write {r.write_ms:7.1f} ms/frame (writer thread, max {r.write_max_ms:.1f})  "
-                f"{r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames]",
-                flush=True,
-            )
+            print(f"{r.particles:>9d} particles  {r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames a run]", flush=True)
+            for kind, by_writer in r.writers.items():
+                print(f"  {kind} stand-in solver alone {r.solver_ms[kind]:7.1f} ms/frame", flush=True)
+                for name, c in by_writer.items():
+                    print(f"    {name:7s} writer: simulation thread copy {c.copy_ms:6.1f} + wait {c.wait_ms:5.1f} "
+                          f"ms/frame (longest {c.stall_max_ms:6.1f}), step {c.step_ms:7.1f}, frame {c.frame_ms:7.1f} "
+                          f"ms ({c.loss_pct:+5.1f} %, rounds {c.loss_range[0]:+.0f} to {c.loss_range[1]:+.0f} %); "
+                          f"writer {c.write_ms:6.1f} ms/frame (max {c.write_max_ms:.0f}), start-up {c.startup_ms:.0f} ms",
+                          flush=True)
     if as_json:
         print(json.dumps([asdict(r) for r in results], indent=2))
     return results
