@@ -170,6 +170,7 @@ class _Static:
     material_ids: np.ndarray
     material_names: list[str]
     material_colors: list[tuple[float, float, float]]
+    material_opacity: list[float] | None = None  # per material, [0, 1]; None: all opaque
     domain: tuple | None = None  # (lower, upper) [m]
     colliders: tuple = ()
     scene_name: str = ""
@@ -182,6 +183,12 @@ class _Static:
     def animated_colors(self) -> bool:
         return self.speed_max is not None
 
+    def opacities(self) -> np.ndarray:
+        """Each particle's material opacity (N,), float32."""
+        if self.material_opacity is None:
+            return np.ones(self.particle_count, np.float32)
+        return np.ascontiguousarray(np.asarray(self.material_opacity, np.float32)[self.material_ids])
+
     @property
     def body_count(self) -> int:
         return len(self.body_materials)
@@ -191,11 +198,12 @@ class _Static:
         from the velocities v [m/s] where the material asks for it."""
         palette = np.asarray(self.material_colors, dtype=np.float32).reshape(-1, 3)
         rgb = np.ascontiguousarray(palette[self.material_ids])
-        alpha = np.ones(self.particle_count, np.float32)
+        alpha = self.opacities()
         if self.speed_max is not None and v is not None:
             fast = self.speed_max > 0.0
             speed = np.sqrt(np.einsum("ij,ij->i", v[fast], v[fast]))
-            rgb[fast], alpha[fast] = speed_colors(speed / self.speed_max[fast], 1.0)
+            rgb[fast], scheme_alpha = speed_colors(speed / self.speed_max[fast], 1.0)
+            alpha[fast] *= scheme_alpha
         return rgb, alpha
 
 
@@ -506,6 +514,7 @@ class UsdExporter:
             material_ids=ids,
             material_names=names,
             material_colors=colors,
+            material_opacity=[float(getattr(materials.get(n), "opacity", 1.0)) for n in names],
             domain=(tuple(domain.lower), tuple(domain.upper)) if domain is not None else None,
             colliders=tuple(getattr(scene, "colliders", ()) or ()),
             scene_name=getattr(scene, "name", ""),
@@ -724,12 +733,12 @@ def _define_fluid(stage: Usd.Stage, s: _Static):
         color.SetInterpolation(UsdGeom.Tokens.constant)
         color.Set(Vt.Vec3fArray.FromNumpy(colors))
         opacity.SetInterpolation(UsdGeom.Tokens.constant)
-        opacity.Set(Vt.FloatArray([1.0]))
+        opacity.Set(Vt.FloatArray([float(s.opacities()[0]) if s.particle_count else 1.0]))
     else:
         color.SetInterpolation(UsdGeom.Tokens.vertex)
         color.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(colors[s.material_ids])))
         opacity.SetInterpolation(UsdGeom.Tokens.vertex)
-        opacity.Set(Vt.FloatArray.FromNumpy(np.ones(s.particle_count, np.float32)))
+        opacity.Set(Vt.FloatArray.FromNumpy(s.opacities()))
 
 
 def _define_bodies(stage: Usd.Stage, s: _Static):

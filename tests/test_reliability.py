@@ -247,14 +247,15 @@ def test_signal_finishes_the_frame_keeps_every_frame_and_resumes_bitwise(signame
 
 
 def test_a_full_disk_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
-    real = usd_export.UsdExporter._write_clip
+    real = usd_export._StageWriter._write_clip
 
-    def failing(self, t, *args):
+    def failing(self, t, layer):
         if t == 2:
             raise OSError(errno.ENOSPC, "No space left on device", str(self.frames_dir / "frame.000002.usdc"))
-        return real(self, t, *args)
+        return real(self, t, layer)
 
-    monkeypatch.setattr(usd_export.UsdExporter, "_write_clip", failing)
+    monkeypatch.setattr(usd_export._StageWriter, "_write_clip", failing)
+    monkeypatch.setattr(usd_export, "DEFAULT_WRITER", "thread")  # a patch reaches only a writer in this process
     out = tmp_path / "f.usd"
     assert main(["run", "dam_break", "--frames", "20", *SMALL, "--out", str(out), "--quiet"]) == 1
     err = capsys.readouterr().err.strip().splitlines()

@@ -358,3 +358,17 @@ def test_default_output_layout_names_no_absolute_paths(run):
     text = path.read_text()
     assert str(path.parent) not in text and "@./mixed.frames/" in text
     assert os.path.getsize(path) < 2000
+
+
+def test_material_opacity_is_exported_as_display_opacity(tmp_path):
+    # a display-only opacity of the tea reaches the stage; the pearls keep their speed scheme's opacity
+    scene = pbf.load_scene("boba_tea", overrides={"particles.radius": 0.006, "materials.milk_tea.opacity": 0.25})
+    sim = pbf.Simulator(scene, device="cpu")
+    sim.run(frames=2, output=tmp_path / "b.usd", progress=False)
+    stage = Usd.Stage.Open(str(tmp_path / "b.usd"))
+    pv = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Fluid"))
+    alpha = np.asarray(pv.GetPrimvar("displayOpacity").Get(2))
+    tea = sim.body_ids() < 0
+    assert alpha.shape == (sim.particle_count,)
+    np.testing.assert_allclose(alpha[tea], 0.25, atol=1e-6)
+    assert np.all((alpha[~tea] > 0.0) & (alpha[~tea] <= 1.0)) and np.any(alpha[~tea] != 0.25)
