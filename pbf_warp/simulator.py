@@ -260,6 +260,12 @@ class Simulator:
         """Density [kg/m^3] from the last constraint evaluation (walls included), shape (N,)."""
         return self.solver.density.numpy().copy()
 
+    def export_arrays(self) -> dict:
+        """The Warp arrays that UsdExporter copies once a frame, straight into its shared memory (not copies: read
+        them between steps, never write them): ``x`` positions [m] and ``v`` velocities [m/s] (N, vec3), ``rho``
+        densities [kg/m^3] (N,), in the order of positions()."""
+        return {"x": self.state.particle_x, "v": self.state.particle_v, "rho": self.solver.density}
+
     def material_ids(self) -> np.ndarray:
         """Material index of each particle into material_names, shape (N,)."""
         return self.model.particle_material.numpy().copy()

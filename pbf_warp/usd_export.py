@@ -210,10 +210,10 @@ class _Static:
 @dataclass
 class ExportTimings:
     """Where export time goes [s], over ``frames`` frames. In the caller's (simulation) thread: ``copy``, reading
-    the simulator's arrays and copying them into a shared-memory slot, and ``wait``, waiting for a free slot (only
-    when the writer falls behind), with ``stall_max`` the longest that one ``write_frame`` took in all. In the
-    writer: ``write`` (building the frame's layer, writing it, renaming it, and rewriting the root), ``write_max``
-    the slowest frame's write; ``bytes_written`` by the frame layers."""
+    the simulator's arrays straight into a shared-memory slot, and ``wait``, waiting for a free slot (only when
+    the writers fall behind), with ``stall_max`` the longest that one ``write_frame`` took in all. In the writers:
+    ``write`` (building the frame's layer, writing it and renaming it), ``write_max`` the slowest frame's write,
+    summed over writers that work at the same time; ``bytes_written`` by the frame layers."""
 
     frames: int = 0
     copy: float = 0.0
@@ -222,11 +222,26 @@ class ExportTimings:
     write: float = 0.0
     write_max: float = 0.0
     bytes_written: int = 0
+    root: float = 0.0  # in writer 0 (the sequencer): rewriting the root layer, over all its rewrites
 
 
 WRITER_PROCESS = "process"
 WRITER_THREAD = "thread"
 DEFAULT_WRITER = WRITER_PROCESS  # what UsdExporter(writer=None) uses
+MAX_DEFAULT_WRITERS = 4  # UsdExporter(writers=None) with writer processes: up to this many, one core left free
+
+
+def default_writers(writer: str = WRITER_PROCESS) -> int:
+    """How many writers UsdExporter(writers=None) starts: min(4, cores - 1), at least 1, for writer processes
+    (a 16-core GPU host: 4, each writing a frame's layer while the others write theirs); 1 writer thread (threads
+    share this process's GIL, which OpenUSD holds while it serialises a layer, so more would not write faster)."""
+    if writer == WRITER_THREAD:
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(MAX_DEFAULT_WRITERS, cores - 1))
 
 
 class UsdExporter:
@@ -239,18 +254,22 @@ class UsdExporter:
                 usd.write_frame(sim)
 
     path: the root layer (``.usd``, ``.usda`` or ``.usdc``); an existing stage there is replaced. fps: frames
-    per second, also the stage's time codes per second. queue_size: frames that may wait for the writer.
-    writer: ``"process"`` (the default, ``DEFAULT_WRITER``), a writer process of its own, so that USD's work never
-    holds this process's GIL; or ``"thread"``, a thread of this process (for embedded Pythons that cannot start a
-    child: there the simulation thread waits while USD serialises a layer). Both run the same code
-    (``pbf_warp.usd_writer`` and ``_StageWriter``).
+    per second, also the stage's time codes per second. queue_size: frames that may wait for each writer (the
+    shared-memory slots are writers x queue_size frames). writer: ``"process"`` (the default, ``DEFAULT_WRITER``),
+    writer processes of their own, so that USD's work never holds this process's GIL; or ``"thread"``, threads of
+    this process (for embedded Pythons that cannot start a child: there the simulation thread waits while USD
+    serialises a layer). writers: how many write frame layers at once (default ``default_writers(writer)``:
+    min(4, cores - 1) processes, 1 thread); writer 0 also rewrites the root, only ever up to the last frame
+    before which every frame is on disk. All of them run the same code (``pbf_warp.usd_writer`` and
+    ``_StageWriter``).
 
     Frame k is written at time code k (``sim.frame``). Time codes must be integers that grow by a constant
     stride. The particle set (count, order, materials) must not change during a run. Leaving the ``with``
     block — also by an exception or Ctrl-C — writes every frame already handed to ``write_frame``.
     """
 
-    def __init__(self, path: str | Path, fps: float = 60.0, *, queue_size: int = 4, writer: str | None = None):
+    def __init__(self, path: str | Path, fps: float = 60.0, *, queue_size: int = 4, writer: str | None = None,
+                 writers: int | None = None):
         if not fps > 0:
             raise ValueError(f"fps must be positive, got {fps}")
         if queue_size < 1:
@@ -258,6 +277,9 @@ class UsdExporter:
         writer = DEFAULT_WRITER if writer is None else writer
         if writer not in (WRITER_PROCESS, WRITER_THREAD):
             raise ValueError(f"writer {writer!r}: expected {WRITER_PROCESS!r} or {WRITER_THREAD!r}")
+        writers = default_writers(writer) if writers is None else int(writers)
+        if writers < 1:
+            raise ValueError(f"writers must be at least 1, got {writers}")
         self.path = Path(path)
         if self.path.suffix not in (".usd", ".usda", ".usdc"):
             raise ValueError(f"{self.path}: expected a .usd, .usda or .usdc file")
@@ -265,6 +287,7 @@ class UsdExporter:
         self.frames_dir = frames_dir(self.path)
         self.queue_size = int(queue_size)
         self.writer = writer
+        self.writers = writers
         self.frames_written = 0  # frames on disk and named by the root layer (as far as the writer has said)
         self.timings = ExportTimings()
         self._queue = None  # usd_writer.FrameQueue
@@ -276,6 +299,7 @@ class UsdExporter:
         self._first_time: int | None = None
         self._last_time: int | None = None
         self._stride: int | None = None
+        self._slot_arrays: dict = {}  # (slot, name) -> a Warp CPU array over the slot's view, for wp.copy
 
     # -- the caller's side
     def __enter__(self):
@@ -330,7 +354,7 @@ class UsdExporter:
         self._static = self._static_from(sim, sim.particle_count)
         self._first_time, self._last_time, self._stride = first, frame, 1
         # the root is rewritten here, once, by the same code the writer uses
-        _StageWriter(self.path, self.fps, self._static, frames_written=frame - first).write_root(frame, first, 1)
+        _StageWriter(self.path, self.fps, self._static, frames_written=frame - first + 1).write_root(frame, first, 1)
         self._frames_before = self.frames_written = frame - first + 1
         for f in self.frames_dir.iterdir():
             if f.name.startswith(_TMP_PREFIX):
@@ -343,12 +367,13 @@ class UsdExporter:
         return self
 
     def write_frame(self, sim, time_code: int | None = None):
-        """Hand the simulator's current state to the writer, at ``time_code`` (default: ``sim.frame``).
+        """Hand the simulator's current state to the writers, at ``time_code`` (default: ``sim.frame``).
 
-        Reads ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy copies) and copies them into
-        a free slot of the shared queue; on the first frame also ``sim.particle_radius``, ``sim.material_ids()``,
-        ``sim.material_names`` and ``sim.scene``. Waits only when ``queue_size`` frames are already waiting for
-        the writer.
+        With a ``sim.export_arrays()`` (Simulator's: its Warp arrays of positions, velocities and densities, not
+        copies) each array is copied once, by ``wp.copy``, from the device straight into a free slot of the shared
+        queue; otherwise ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy arrays) are copied
+        into it. On the first frame also ``sim.particle_radius``, ``sim.material_ids()``, ``sim.material_names``
+        and ``sim.scene``. Waits only when every slot is taken (the writers fell behind).
         """
         if not self.is_open:
             raise RuntimeError("UsdExporter is not open: use it as a context manager or call open() first")
@@ -356,17 +381,19 @@ class UsdExporter:
         self._raise_writer_error()
         t = self._check_time(sim.frame if time_code is None else time_code)
         t0 = time.perf_counter()
-        x = np.asarray(sim.positions(), dtype=np.float32)
-        v = np.asarray(sim.velocities(), dtype=np.float32)
-        rho = np.asarray(sim.densities(), dtype=np.float32)
+        source = getattr(sim, "export_arrays", None)
+        if source is not None:  # Warp arrays, copied below, once a slot is free
+            arrays = dict(source())
+        else:
+            arrays = {"x": sim.positions(), "v": sim.velocities(), "rho": sim.densities()}
+        n = len(arrays["x"])
         if self._static is None:
-            self._static = self._static_from(sim, len(x))
-        bodies = None
+            self._static = self._static_from(sim, n)
         if self._static.body_count:
-            bodies = tuple(np.asarray(a, dtype=np.float32) for a in sim.body_transforms())
-        if len(x) != self._static.particle_count:
+            arrays["body_pos"], arrays["body_quat"] = sim.body_transforms()
+        if n != self._static.particle_count:
             raise ValueError(
-                f"particle count changed from {self._static.particle_count} to {len(x)}: "
+                f"particle count changed from {self._static.particle_count} to {n}: "
                 "a UsdExporter writes one fixed particle set per stage"
             )
         if not self._queue.is_set_up:
@@ -379,12 +406,7 @@ class UsdExporter:
         self._take_replies()
         self._raise_writer_error()
         t2 = time.perf_counter()
-        views["x"][...] = x
-        views["v"][...] = v
-        views["rho"][...] = rho
-        if bodies is not None:
-            views["body_pos"][...] = bodies[0]
-            views["body_quat"][...] = bodies[1]
+        self._copy_into(slot, views, arrays)
         try:
             self._queue.submit(slot, (t, self._first_time, self._stride or 1))
         except usd_writer.WriterDied:
@@ -396,6 +418,28 @@ class UsdExporter:
         self.timings.copy += (t1 - t0) + (t3 - t2)
         self.timings.wait += t2 - t1
         self.timings.stall_max = max(self.timings.stall_max, t3 - t0)
+
+    def _copy_into(self, slot: int, views: dict, arrays: dict):
+        """Copy each array (Warp, on any device, or numpy) into the slot's view of the same name: one copy each."""
+        wp = device = None
+        for name, a in arrays.items():
+            if isinstance(a, np.ndarray) or not hasattr(a, "device"):
+                np.copyto(views[name], np.asarray(a).reshape(views[name].shape), casting="same_kind")
+                continue
+            if wp is None:
+                import warp as wp  # only where the simulator hands Warp arrays: the writer processes import no Warp
+            dst = self._slot_arrays.get((slot, name))
+            if dst is None or dst.dtype != a.dtype:
+                dst = wp.array(views[name], dtype=a.dtype, device="cpu", copy=False)  # aliases the slot
+                if dst.ptr != views[name].ctypes.data or dst.shape != a.shape:
+                    raise TypeError(f"{name}: a {a.dtype.__name__} array of shape {a.shape} does not fit its "
+                                    f"slot ({views[name].dtype}, {views[name].shape})")
+                self._slot_arrays[(slot, name)] = dst
+            wp.copy(dst, a)
+            if a.device.is_cuda:
+                device = a.device
+        if device is not None:  # a device-to-host copy into pageable memory: done before the writer reads it
+            wp.synchronize_device(device)
 
     def flush(self):
         """Wait until every frame handed over so far is on disk and named by the root layer (or the writer
@@ -430,11 +474,14 @@ class UsdExporter:
             raise RuntimeError("close the exporter before flattening its stage")
         return flatten(self.path, dst)
 
+    _HANDLER = f"{__name__}:_stage_writer"  # what the writers build (tests put a slower one here)
+
     def _start_writer(self):
         self._queue = usd_writer.FrameQueue(
-            f"{__name__}:_stage_writer", (str(self.path), self.fps), slot_count=self.queue_size, mode=self.writer,
-            name=f"usd-writer {self.path.name}",
+            self._HANDLER, (str(self.path), self.fps), slot_count=self.queue_size * self.writers,
+            writers=self.writers, mode=self.writer, name=f"usd-writer {self.path.name}",
         )
+        self._slot_arrays = {}
 
     def _set_up_queue(self):
         """Size the shared slots for this particle set, and put the per-particle static arrays beside them."""
@@ -459,11 +506,14 @@ class UsdExporter:
         for msg in q.take_replies():
             if msg[0] == "done":
                 _, dt, nbytes = msg[1]
-                self.frames_written += 1
                 self.timings.frames += 1
                 self.timings.write += dt
                 self.timings.write_max = max(self.timings.write_max, dt)
                 self.timings.bytes_written += nbytes
+            elif msg[0] == "advanced":  # the root names the first `count` frames handed over, all on disk
+                count, dt = msg[1], msg[2]
+                self.frames_written = self._frames_before + count
+                self.timings.root += dt
             elif self._error is None:  # "error": the first one is the cause
                 self._error = msg[1]
 
@@ -525,6 +575,16 @@ class UsdExporter:
         )
 
     def _raise_writer_error(self):
+        if self._error is not None and not self._error_reported and self.is_open:
+            # let the other writers finish what they were handed (and the root catch up) before saying how far
+            # the stage got: an error of one writer can overtake the sequencer's last 'advanced'
+            q, self._queue = self._queue, None
+            try:
+                q.close()
+            except usd_writer.WriterDied:
+                pass
+            finally:
+                self._take_replies(q)
         if self._error is not None and not self._error_reported:
             self._error_reported = True
             raise ExportError(
@@ -551,24 +611,34 @@ class _StageWriter:
         self.fps = fps
         self.frames_dir = frames_dir(path)
         self._static = static
-        self.frames_written = frames_written
+        self._frames_before = self.frames_written = frames_written  # frames named by the root
+        self._static_written = False
         self._root: Sdf.Layer | None = None
 
     # the usd_writer handler interface
     def frame(self, header, views: dict, release) -> tuple:
-        """Write the frame in `views` at time code t = header[0]; returns (t, seconds, bytes of its layer)."""
+        """Write the layer of the frame in `views` at time code t = header[0]; returns (t, seconds, bytes of its
+        layer). Any writer: the layer is a file of its own, named by the root only once ``advance`` says so."""
         t0 = time.perf_counter()
-        t, first, stride = header
+        t = header[0]
         bodies = (views["body_pos"], views["body_quat"]) if "body_pos" in views else None
         layer = self._clip_layer(t, views["x"], views["v"], views["rho"], bodies)
         release()  # the layer holds its own copies: the slot can take the next frame
-        if self.frames_written == 0:
+        nbytes = self._write_clip(t, layer)
+        return t, time.perf_counter() - t0, nbytes
+
+    def advance(self, header, count: int) -> float:
+        """Writer 0 only: the first `count` frames handed over are all on disk, the last at time code header[0];
+        name them in the root (after the static layer and the manifest, for a new stage). Returns the seconds."""
+        t0 = time.perf_counter()
+        t, first, stride = header
+        if self.frames_written == 0 and not self._static_written:
             self._write_static(self._static)
             self._write_manifest()
-        nbytes = self._write_clip(t, layer)
+            self._static_written = True
+        self.frames_written = self._frames_before + count
         self.write_root(t, first, stride)
-        self.frames_written += 1
-        return t, time.perf_counter() - t0, nbytes
+        return time.perf_counter() - t0
 
     def close(self):
         pass
@@ -638,8 +708,8 @@ class _StageWriter:
         _export_atomically(layer, self.frames_dir / MANIFEST_NAME)
 
     def write_root(self, t: int, first: int, stride: int):
-        """Stage metadata and the clip template from frame `first` to frame t; small and the same size at any
-        frame."""
+        """Stage metadata and the clip template from frame `first` to frame t (``frames_written`` frames); small and
+        the same size at any frame."""
         if self._root is None:
             root = self._new_layer(_layer_format(self.path))
             root.pseudoRoot.SetInfo(UsdGeom.Tokens.upAxis, UsdGeom.Tokens.y)
@@ -671,7 +741,7 @@ class _StageWriter:
                 "scene": s.scene_name,
                 "particleCount": s.particle_count,
                 "particleRadius": s.radius,
-                "framesFinished": self.frames_written + 1,
+                "framesFinished": self.frames_written,
             }
         }
         _export_atomically(root, self.path, _layer_format(self.path))

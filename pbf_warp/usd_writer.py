@@ -20,13 +20,22 @@ last of them exits: a kill leaves nothing behind in /dev/shm. (multiprocessing's
 Python too, but it imports the caller's ``__main__`` again in the child, which runs a user's script without an
 ``if __name__ == "__main__"`` guard a second time; this child runs only the writer's code.)
 
+**Several writers.** ``writers=N`` starts N of them on the one region (``slot_count`` slots in all); each frame
+goes to the writer with the fewest frames outstanding, so frames may finish out of order. Writer 0 is the
+sequencer: the others send it each frame they finish (through one pipe that only the writers hold), and it
+calls its handler's ``advance`` once the frames before have all finished, in submission order. The sequencer
+waits for that pipe's end-of-file, which comes once every other writer has ended, before it ends itself: when
+the simulation process is killed, every frame it submitted is written and announced.
+
 ``mode="thread"``: the same writer loop in a thread of this process (for embedded Pythons whose
 ``sys.executable`` cannot start a child, e.g. inside Blender); it shares the GIL with the simulation.
 
 The handler (``"module:factory"``) is built in the writer as ``factory(config, static_views, header)`` (the
 ``set_up`` arguments) and must offer
 ``frame(header, views, release)``, which calls ``release()`` once it no longer reads the views and returns a
-small picklable result for the ``done`` reply, and ``close()``.
+small picklable result for the ``done`` reply; ``advance(header, count)`` (called in the sequencer only, with the
+header of the last of the first `count` frames, once all of them are finished), whose result goes in an
+``advanced`` reply; and ``close()``.
 """
 
 from __future__ import annotations
@@ -41,7 +50,7 @@ import subprocess
 import sys
 import tempfile
 import threading
-from multiprocessing.connection import Connection
+from multiprocessing.connection import Connection, wait
 
 import numpy as np
 
@@ -106,52 +115,94 @@ def _bootstrap_code() -> str:
     )
 
 
+class _Writer:
+    """The simulation side's end of one writer: its pipes, its process or thread, what it was handed."""
+
+    def __init__(self, index: int):
+        self.index = index
+        self.send = self.recv = self.proc = self.thread = None
+        self.outstanding = 0  # frames handed to it and not yet on disk
+        self.closed = False  # it said 'closed'
+        self.died: str | None = None
+
+
 class FrameQueue:
     """The simulation side of the queue.
 
-    handler: ``"module:factory"`` of the writer's handler (imported in the writer); config: picklable, passed to
-    it. slot_count: frames that may be queued at once. mode: ``"process"`` or ``"thread"``.
+    handler: ``"module:factory"`` of the writer's handler (imported in each writer); config: picklable, passed to
+    it. slot_count: frames that may be queued at once, over all writers. writers: how many writer processes (or
+    threads) write frames at once; each frame goes to the one with the fewest frames outstanding. Writer 0 is
+    also the sequencer: the others tell it (through one pipe of their own, each message a single write of less
+    than PIPE_BUF bytes, so never interleaved) which frames they finished, and it calls its handler's
+    ``advance(header, count)`` with the header of the last frame of the longest finished run 0..count-1 each time
+    that run grows, so frames finished out of order are only ever announced in order. mode: ``"process"`` or
+    ``"thread"``.
     """
 
-    def __init__(self, handler: str, config, *, slot_count: int, mode: str = "process", name: str = "writer"):
+    def __init__(self, handler: str, config, *, slot_count: int, writers: int = 1, mode: str = "process",
+                 name: str = "writer"):
         if mode not in ("process", "thread"):
             raise ValueError(f"writer mode {mode!r}: expected 'process' or 'thread'")
+        if writers < 1:
+            raise ValueError(f"writers must be at least 1, got {writers}")
         self.mode = mode
         self.slot_count = int(slot_count)
         self._handler, self._config = handler, config
         self._fd = _anonymous_file()
         self._region: _Region | None = None
         self._free: list[int] = []
-        self._replies: list = []  # 'done' results and errors, in order, for the caller to take
-        self._closed_reply = False
-        self._died: str | None = None
-        r1, w1 = os.pipe()  # to the writer
-        r2, w2 = os.pipe()  # from the writer
-        self._send = Connection(w1, readable=False)
-        self._recv = Connection(r2, writable=False)
-        self.proc = self.thread = None
-        if mode == "process":
+        self._replies: list = []  # 'done', 'advanced' results and errors, in order of arrival, for the caller
+        self._seq = 0  # frames submitted
+        self.writers = [_Writer(i) for i in range(int(writers))]
+        # the sequencer's pipe: read by writer 0, written by the others
+        seq_r, seq_w = os.pipe() if writers > 1 else (-1, -1)
+        try:
+            for w in self.writers:
+                r1, w1 = os.pipe()  # to the writer
+                r2, w2 = os.pipe()  # from the writer
+                w.send = Connection(w1, readable=False)
+                w.recv = Connection(r2, writable=False)
+                seq_fd = seq_r if w.index == 0 else seq_w
+                if mode == "thread" and seq_fd >= 0:
+                    seq_fd = os.dup(seq_fd)  # each thread closes its own
+                own = [r1, w2]  # this process's copies of the writer's ends, closed once it has them
+                try:
+                    self._start(w, r1, w2, seq_fd, handler, name)
+                finally:
+                    for fd in own:
+                        os.close(fd)
+        except BaseException:
+            for w in self.writers:
+                for c in (w.send, w.recv):
+                    if c is not None:
+                        c.close()
+            os.close(self._fd)
+            raise
+        finally:
+            # only the writers hold the sequencer's pipe: writer 0 reads its end-of-file once the others have ended
+            for fd in (seq_r, seq_w):
+                if fd >= 0:
+                    os.close(fd)
+
+    def _start(self, w: _Writer, r1: int, w2: int, seq_fd: int, handler: str, name: str):
+        role = "sequencer" if w.index == 0 else "writer"
+        if self.mode == "process":
             pkg_dir = os.path.dirname(os.path.abspath(__file__))
+            fds = (r1, w2, self._fd) + ((seq_fd,) if seq_fd >= 0 else ())
             try:
-                self.proc = subprocess.Popen(
+                w.proc = subprocess.Popen(
                     [sys.executable, "-c", _bootstrap_code(), pkg_dir, json.dumps(sys.path), str(r1), str(w2),
-                     str(self._fd), str(os.getpid()), handler],
-                    pass_fds=(r1, w2, self._fd), stdin=subprocess.DEVNULL, start_new_session=True,
+                     str(self._fd), str(os.getpid()), handler, role, str(seq_fd)],
+                    pass_fds=fds, stdin=subprocess.DEVNULL, start_new_session=True,
                 )
             except OSError as e:
-                self._send.close()
-                self._recv.close()
-                os.close(self._fd)
                 raise OSError(e.errno, f"cannot start the writer process with {sys.executable!r} ({e.strerror}); "
                               "UsdExporter(..., writer='thread') needs none") from None
-            finally:
-                os.close(r1)
-                os.close(w2)
         else:
-            child = (Connection(r1, writable=False), Connection(w2, readable=False))
-            self.thread = threading.Thread(target=_serve, args=(*child, self._fd, None, handler),
-                                           name=name, daemon=True)
-            self.thread.start()
+            child = (Connection(os.dup(r1), writable=False), Connection(os.dup(w2), readable=False))
+            w.thread = threading.Thread(target=_serve, args=(*child, self._fd, None, handler, role, seq_fd),
+                                        name=f"{name} {w.index}", daemon=True)
+            w.thread.start()
 
     # -- setup, once the frame's shape is known
     @property
@@ -176,88 +227,110 @@ class FrameQueue:
         self._free = list(range(self.slot_count))
         return self._region.static
 
+    @property
+    def died(self) -> str | None:
+        """Why the first writer that ended unasked ended, or None."""
+        return next((w.died for w in self.writers if w.died is not None), None)
+
     # -- per frame
     def acquire(self) -> tuple[int, dict]:
-        """A free slot and its views; waits while every slot is queued or being read by the writer."""
+        """A free slot and its views; waits while every slot is queued or being read by a writer."""
         if not self._setup_sent:  # the static arrays are filled by now
-            self._post(self._layout_msg)
+            for w in self.writers:
+                self._post(w, self._layout_msg)
             self._setup_sent = True
         self.poll(0)
         while not self._free:
-            if self._died is not None:
-                raise WriterDied(self._died)
+            if self.died is not None:
+                raise WriterDied(self.died)
             self.poll(PARENT_CHECK_S)
         k = self._free.pop()
         return k, self._region.slots[k]
 
     def submit(self, slot: int, header):
-        self._post(("frame", slot, header))
+        """Hand the frame in `slot` to the writer with the fewest frames outstanding (the lowest index of those)."""
+        w = min(self.writers, key=lambda w: w.outstanding)
+        self._post(w, ("frame", slot, self._seq, header))
+        self._seq += 1
+        w.outstanding += 1
 
     def poll(self, timeout: float = 0.0):
-        """Read the writer's replies that have arrived (waiting up to `timeout` [s] for the first)."""
-        if self._recv.closed:
-            return
-        try:
-            while self._recv.poll(timeout):
-                timeout = 0
-                self._take(self._recv.recv())
-        except (EOFError, OSError):
-            self._writer_gone()
+        """Read the writers' replies that have arrived (waiting up to `timeout` [s] for the first)."""
+        open_ = {w.recv: w for w in self.writers if not w.recv.closed and w.died is None and not w.closed}
+        while open_:
+            ready = wait(list(open_), timeout)
+            if not ready:
+                return
+            timeout = 0
+            for c in ready:
+                w = open_[c]
+                try:
+                    self._take(w, c.recv())
+                except (EOFError, OSError):
+                    self._writer_gone(w)
+                if w.died is not None or w.closed:
+                    del open_[c]
 
     def take_replies(self) -> list:
         out, self._replies = self._replies, []
         return out
 
     def close(self):
-        """Ask the writer to finish what it was sent, wait for it, and free everything."""
+        """Ask the writers to finish what they were sent, wait for them, and free everything."""
         try:
-            if self._died is None:
+            if self.died is None:
                 if self._region is not None and not self._setup_sent:
-                    self._post(self._layout_msg)
+                    for w in self.writers:
+                        self._post(w, self._layout_msg)
                     self._setup_sent = True
-                self._post(("close",))
-                while not self._closed_reply and self._died is None:
-                    self.poll(PARENT_CHECK_S)
+                for w in self.writers:
+                    self._post(w, ("close",))
+            while any(not w.closed and w.died is None for w in self.writers):
+                self.poll(PARENT_CHECK_S)
         finally:
-            self._send.close()
-            self._recv.close()
-            if self.proc is not None:
-                self.proc.wait()
-            if self.thread is not None:
-                self.thread.join()
+            for w in self.writers:
+                w.send.close()
+                w.recv.close()
+                if w.proc is not None:
+                    w.proc.wait()
+                if w.thread is not None:
+                    w.thread.join()
             if self._region is not None:
                 self._region.close()
             os.close(self._fd)
 
     # -- internals
-    def _post(self, msg):
-        if self._died is not None:
-            raise WriterDied(self._died)
+    def _post(self, w: _Writer, msg):
+        if self.died is not None:
+            raise WriterDied(self.died)
         try:
-            self._send.send(msg)
+            w.send.send(msg)
         except OSError:  # a broken pipe: the writer is gone
-            self._writer_gone()
-            raise WriterDied(self._died) from None
+            self._writer_gone(w)
+            raise WriterDied(self.died) from None
 
-    def _take(self, msg):
+    def _take(self, w: _Writer, msg):
         kind = msg[0]
         if kind == "free":
             self._free.append(msg[1])
-        elif kind in ("done", "error"):
+        elif kind == "done":
+            w.outstanding -= 1
+            self._replies.append(msg)
+        elif kind in ("advanced", "error"):
             self._replies.append(msg)
         elif kind == "closed":
-            self._closed_reply = True
+            w.closed = True
 
-    def _writer_gone(self):
-        if self._died is not None or self._closed_reply:
+    def _writer_gone(self, w: _Writer):
+        if w.died is not None or w.closed:
             return
-        if self.proc is not None:
-            rc = self.proc.wait()
+        if w.proc is not None:
+            rc = w.proc.wait()
             how = f"killed by {signal.Signals(-rc).name}" if rc < 0 else f"exit status {rc}"
-            self._died = f"the writer process ended unexpectedly ({how})"
+            w.died = f"writer process {w.index} ended unexpectedly ({how})"
         else:
-            self._died = "the writer thread ended unexpectedly"
-        self._replies.append(("error", WriterDied(self._died)))
+            w.died = f"writer thread {w.index} ended unexpectedly"
+        self._replies.append(("error", WriterDied(w.died)))
         self._free = []
 
 
@@ -265,11 +338,12 @@ class FrameQueue:
 
 
 def serve_child(argv: list[str]):
-    """The writer process's main: argv = read fd, write fd, region fd, parent pid, handler."""
+    """The writer process's main: argv = read fd, write fd, region fd, parent pid, handler, role, sequencer fd."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the simulation process decides when to stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    r, w, fd, parent, handler = argv
-    _serve(Connection(int(r), writable=False), Connection(int(w), readable=False), int(fd), int(parent), handler)
+    r, w, fd, parent, handler, role, seq_fd = argv
+    _serve(Connection(int(r), writable=False), Connection(int(w), readable=False), int(fd), int(parent), handler,
+           role, int(seq_fd))
 
 
 def _picklable(e: BaseException) -> BaseException:
@@ -280,8 +354,30 @@ def _picklable(e: BaseException) -> BaseException:
         return RuntimeError(f"{type(e).__name__}: {e}")
 
 
-def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, handler_spec: str):
-    """The writer loop: the same for a process and a thread. parent: the pid to watch (None in a thread)."""
+class _Sequencer:
+    """Writer 0's record of the finished frames: it announces the longest finished run 0..count-1, in order."""
+
+    def __init__(self):
+        self.count = 0  # frames 0..count-1 are finished and announced
+        self.finished: dict[int, object] = {}  # seq -> header, finished beyond the run
+
+    def finish(self, seq: int, header):
+        self.finished[seq] = header
+
+    def advance(self):
+        """The header of the last frame of the run, if it grew, else None."""
+        last = None
+        while self.count in self.finished:
+            last = self.finished.pop(self.count)
+            self.count += 1
+        return last
+
+
+def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, handler_spec: str,
+           role: str = "sequencer", seq_fd: int = -1):
+    """The writer loop: the same for a process and a thread, for writer 0 (role "sequencer", which reads the other
+    writers' finished frames from seq_fd and announces them in order) and the others (role "writer", which write
+    theirs to it). parent: the pid to watch (None in a thread)."""
     gone = False  # the simulation side has stopped reading: keep writing what was sent, reply nothing
 
     def reply(msg):
@@ -292,20 +388,60 @@ def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, hand
             except OSError:
                 gone = True
 
+    sequencer = role == "sequencer"
+    seq = None  # the sequencer's pipe, from the others (sequencer) or to it (writer)
+    if seq_fd >= 0:
+        seq = Connection(seq_fd, writable=False) if sequencer else Connection(seq_fd, readable=False)
+    order = _Sequencer() if sequencer else None
     module, _, factory = handler_spec.partition(":")
     factory = getattr(importlib.import_module(module), factory)
     handler = region = None
     failed = False
+
+    def finished(k, header):
+        """Frame k is on disk: the sequencer announces what is finished in order; a writer tells the sequencer."""
+        nonlocal failed
+        if not sequencer:
+            try:
+                seq.send(("finished", k, header))
+            except OSError:  # the sequencer is gone (it failed, or was killed): nobody announces frames now
+                pass
+            return
+        order.finish(k, header)
+        last = order.advance()
+        if last is not None and not failed:
+            try:
+                reply(("advanced", order.count, handler.advance(last, order.count)))
+            except BaseException as e:
+                failed = True
+                reply(("error", _picklable(e)))
+
+    main_open = True  # the simulation side may send more
+    others_open = sequencer and seq is not None  # writers that may still report finished frames
+    closing = False
     try:
-        while True:
-            if parent is not None and not recv.poll(PARENT_CHECK_S):
-                if os.getppid() != parent:  # orphaned without an end-of-file (should not happen): stop
+        while main_open or others_open:
+            conns = ([recv] if main_open else []) + ([seq] if others_open else [])
+            ready = wait(conns, PARENT_CHECK_S if parent is not None else None)
+            if not ready:
+                if parent is not None and os.getppid() != parent:  # orphaned without an end-of-file: stop
                     return
+                continue
+            if others_open and seq in ready:
+                try:
+                    _, k, header = seq.recv()
+                except (EOFError, OSError):  # every other writer has ended
+                    others_open = False
+                else:
+                    finished(k, header)
+            if not main_open or recv not in ready:
                 continue
             try:
                 msg = recv.recv()
             except (EOFError, OSError):  # the simulation process is gone: everything it sent whole is written
-                return
+                main_open = False
+                gone = True
+                continue
             kind = msg[0]
             if kind == "setup":
                 _, config, size, static, slots, header = msg
@@ -316,33 +452,44 @@ def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, hand
                     failed = True
                     reply(("error", _picklable(e)))
             elif kind == "frame":
-                _, k, header = msg
+                _, slot, k, header = msg
                 released = False
 
                 def release():
                     nonlocal released
                     if not released:
                         released = True
-                        reply(("free", k))
+                        reply(("free", slot))
 
+                ok = False  # on disk: only then is it reported finished
                 try:
                     if not failed:
-                        reply(("done", handler.frame(header, region.slots[k], release)))
+                        reply(("done", handler.frame(header, region.slots[slot], release)))
+                        ok = True
                 except BaseException as e:  # nothing is written after an error; the caller raises it
                     failed = True
                     reply(("error", _picklable(e)))
                 finally:
                     release()
+                if ok:
+                    finished(k, header)
             elif kind == "close":
-                if handler is not None and not failed:
-                    try:
-                        handler.close()
-                    except BaseException as e:
-                        reply(("error", _picklable(e)))
-                reply(("closed",))
-                return
+                main_open = False
+                closing = True
+                if not sequencer and seq is not None:
+                    seq.close()  # this writer has reported all it will: the sequencer may see its end
+                    seq = None
+        if closing:
+            if handler is not None and not failed:
+                try:
+                    handler.close()
+                except BaseException as e:
+                    reply(("error", _picklable(e)))
+            reply(("closed",))
     finally:
         if region is not None:
             region.close()
         recv.close()
         send.close()
+        if seq is not None:
+            seq.close()

@@ -39,6 +39,9 @@ class HoldTheGil:
             got_through = os.path.getsize(self.got) == 1
         return header, x0, got_through, "warp" in sys.modules
 
+    def advance(self, header, count):
+        return header, count
+
     def close(self):
         pass
 
