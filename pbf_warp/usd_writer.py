@@ -131,7 +131,7 @@ class FrameQueue:
 
     handler: ``"module:factory"`` of the writer's handler (imported in each writer); config: picklable, passed to
     it. slot_count: frames that may be queued at once, over all writers. writers: how many writer processes (or
-    threads) write frames at once; each frame goes to the one with the fewest frames outstanding. Writer 0 is
+    threads) write frames at once; each frame goes to the one with the fewest frames outstanding, in turn. Writer 0 is
     also the sequencer: the others tell it (through one pipe of their own, each message a single write of less
     than PIPE_BUF bytes, so never interleaved) which frames they finished, and it calls its handler's
     ``advance(header, count)`` with the header of the last frame of the longest finished run 0..count-1 each time
@@ -153,6 +153,7 @@ class FrameQueue:
         self._free: list[int] = []
         self._replies: list = []  # 'done', 'advanced' results and errors, in order of arrival, for the caller
         self._seq = 0  # frames submitted
+        self._last = -1  # the writer that took the last frame
         self.writers = [_Writer(i) for i in range(int(writers))]
         # the sequencer's pipe: read by writer 0, written by the others
         seq_r, seq_w = os.pipe() if writers > 1 else (-1, -1)
@@ -248,10 +249,14 @@ class FrameQueue:
         return k, self._region.slots[k]
 
     def submit(self, slot: int, header):
-        """Hand the frame in `slot` to the writer with the fewest frames outstanding (the lowest index of those)."""
-        w = min(self.writers, key=lambda w: w.outstanding)
+        """Hand the frame in `slot` to the writer with the fewest frames outstanding (of those, the next one after
+        the writer that took the last frame, in turn)."""
+        n = len(self.writers)
+        turn = [self.writers[(self._last + 1 + i) % n] for i in range(n)]
+        w = min(turn, key=lambda w: w.outstanding)
         self._post(w, ("frame", slot, self._seq, header))
         self._seq += 1
+        self._last = w.index
         w.outstanding += 1
 
     def poll(self, timeout: float = 0.0):

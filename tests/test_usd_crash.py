@@ -41,14 +41,18 @@ def _kill(proc):
     assert proc.returncode == -signal.SIGKILL
 
 
-def _writer_pid(pid: int) -> int:
-    """The USD writer process that process `pid` started (pbf_warp.usd_writer)."""
+def _writer_pids(pid: int, count: int = 1) -> list[int]:
+    """The `count` USD writer processes that process `pid` started (pbf_warp.usd_writer)."""
     children = []
     for task in Path(f"/proc/{pid}/task").iterdir():
         children += (task / "children").read_text().split()
     writers = [int(c) for c in children if b"serve_child" in Path(f"/proc/{c}/cmdline").read_bytes()]
-    assert len(writers) == 1, children
-    return writers[0]
+    assert len(writers) == count, children
+    return writers
+
+
+def _writer_pid(pid: int) -> int:
+    return _writer_pids(pid)[0]
 
 
 def _ended(pid: int) -> bool:
@@ -109,33 +113,39 @@ import sys
 from pbf_warp.export_bench import SyntheticFrames
 from pbf_warp.usd_export import UsdExporter
 src = SyntheticFrames(int(sys.argv[2]))
-with UsdExporter(sys.argv[1], fps=60, queue_size=2) as usd:
+with UsdExporter(sys.argv[1], fps=60, queue_size=2, writers=int(sys.argv[3])) as usd:
     while True:
         usd.write_frame(src)
         src.step()
 """
 
 
+@pytest.mark.parametrize("writers", [1, 3])
 @pytest.mark.parametrize("attempt", range(4))
-def test_sigkill_at_random_moments_of_writing(attempt, tmp_path):
+def test_sigkill_at_random_moments_of_writing(attempt, writers, tmp_path):
     # the exporter alone, writing as fast as it can, so that the kill lands in the middle of writing a layer,
-    # renaming it, or rewriting the root; every frame named must read back bit for bit
+    # renaming it, or rewriting the root; every frame named must read back bit for bit. With several writers
+    # the frames finish out of order, and the root must still name only frames whose layers are all on disk
     n = 20_000
     out = tmp_path / f"w{attempt}.usd"
-    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(out), str(n)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, cwd=tmp_path)
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(out), str(n), str(writers)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path)
     try:
         seen = _wait_for_frames(proc, out, 1)
-        writer = _writer_pid(proc.pid)
+        pids = _writer_pids(proc.pid, writers)
         time.sleep(np.random.default_rng(attempt).uniform(0.05, 0.6))
     finally:
         _kill(proc)
-    # the stage opens at once, while the writer process may still be writing the frames handed to it ...
+    # the stage opens at once, while the writer processes may still be writing the frames handed to them ...
     _check_stage(out, at_least=seen, particle_count=n)
-    # ... and it ends by itself, having written them, and nothing half-written is left
-    _wait_until_ended(writer)
+    # ... and they end by themselves, having written them, and nothing half-written is left
+    for pid in pids:
+        _wait_until_ended(pid)
     assert not list(tmp_path.rglob(".tmp-*"))
     _, pts, end = _check_stage(out, at_least=seen, particle_count=n)
+    # every frame handed over was written and named: no layer on disk lies beyond the root's end
+    on_disk = sorted(int(p.name.split(".")[1]) for p in (tmp_path / f"w{attempt}.frames").glob("frame.*.usdc"))
+    assert on_disk == list(range(end + 1))
     src = SyntheticFrames(n)
     for k in range(end + 1):
         assert np.array_equal(np.asarray(pts.GetPointsAttr().Get(k), np.float32), src.positions()), k
