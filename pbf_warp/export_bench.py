@@ -25,9 +25,13 @@ RADIUS = 0.004  # m
 
 
 class SyntheticFrames:
-    """Looks like a Simulator to UsdExporter: particle_count particles moving with random velocities."""
+    """Looks like a Simulator to UsdExporter: particle_count particles moving with random velocities.
 
-    def __init__(self, particle_count: int, *, fps: float = 60.0, seed: int = 0):
+    warp_arrays: also offer ``export_arrays()``, as Simulator does: Warp arrays on the CPU device over the same
+    memory (so UsdExporter copies each once, by wp.copy, into its slot); without, the exporter takes
+    positions() / velocities() / densities(), copies, and copies those into the slot."""
+
+    def __init__(self, particle_count: int, *, fps: float = 60.0, seed: int = 0, warp_arrays: bool = False):
         rng = np.random.default_rng(seed)
         n = particle_count
         side = 2.0 * RADIUS * round(n ** (1.0 / 3.0))
@@ -39,6 +43,13 @@ class SyntheticFrames:
         self.particle_radius = RADIUS
         self.material_names = ["water"]
         self.scene = None
+        if warp_arrays:
+            import warp as wp
+
+            self._wp = {"x": wp.array(self._x, dtype=wp.vec3, device="cpu", copy=False),
+                        "v": wp.array(self._v, dtype=wp.vec3, device="cpu", copy=False),
+                        "rho": wp.array(self._rho, dtype=wp.float32, device="cpu", copy=False)}
+            self.export_arrays = lambda: self._wp
 
     def step(self):
         self._x += self._v * self._dt
@@ -59,6 +70,8 @@ class SyntheticFrames:
         return np.zeros(len(self._x), np.int32)
 
 
+WRITER_COUNTS = (1, 2, 4)  # the writer processes measure_writers compares
+QUEUE_DEPTH = 1  # frames queued per writer in measure_writers: a few frames show the steady state
 SOLVER_CPU = "cpu"
 SOLVER_DEVICE = "device"
 LAUNCH_WAIT_S = 1e-3  # one launch of the "device" stand-in: a wait without the GIL [s]
@@ -74,6 +87,7 @@ class StandInSolver(SyntheticFrames):
     needed, so all that can slow it is the GIL (a writer thread) and write_frame itself."""
 
     def __init__(self, particle_count: int, launches: int, kind: str = SOLVER_CPU, **kw):
+        kw.setdefault("warp_arrays", True)  # as the Simulator hands them
         super().__init__(particle_count, **kw)
         self.launches = int(launches)
         self.kind = kind
@@ -128,9 +142,12 @@ class ExportCost:
     wall_ms: float  # per frame, end to end (including the writer finishing the last frames on close)
     solver_ms: dict  # {kind: the stand-in solver's frame alone, export off [ms]}
     writers: dict  # {kind: {"process": WriterCost, "thread": WriterCost}}
+    copy: "CopyCost | None" = None  # the simulation thread's copy, two copies against one
+    by_writers: list = ()  # [WritersCost] for 1, 2, 4 writer processes
 
 
-def _timed_run(src, frames: int, directory: Path, writer: str | None):
+def _timed_run(src, frames: int, directory: Path, writer: str | None, writers: int | None = None,
+               queue_size: int = 4):
     """frames frames of src, written by `writer` ("process", "thread" or None: export off): the step times [s],
     the exporter, the wall time [s] and the time to the first frame on disk [s] (the writer's start-up). The
     first frame is waited for, so the frames after it show the steady state."""
@@ -144,7 +161,7 @@ def _timed_run(src, frames: int, directory: Path, writer: str | None):
             src.step()
             steps.append(time.perf_counter() - t)
         return steps, None, time.perf_counter() - t0, 0.0
-    with UsdExporter(directory / f"{writer}.usd", fps=60, writer=writer) as usd:
+    with UsdExporter(directory / f"{writer}.usd", fps=60, writer=writer, writers=writers, queue_size=queue_size) as usd:
         usd.write_frame(src)
         usd.flush()  # the writer's start and the static layer: once per run, not per frame
         startup = time.perf_counter() - t0
@@ -213,6 +230,98 @@ def measure(particle_count: int, frames: int = 10, directory: str | Path | None 
     )
 
 
+@dataclass
+class CopyCost:
+    """What write_frame's copy takes on the simulation thread [ms per frame], medians over the frames."""
+
+    particles: int
+    two_copies_ms: float  # positions() / velocities() / densities() (each a copy), then each into the slot
+    one_copy_ms: float  # export_arrays(): wp.copy from the (here CPU) Warp arrays straight into the slot
+
+
+def measure_copy(particle_count: int, frames: int = 10, directory=None) -> CopyCost:
+    """The simulation thread's copy per frame both ways, the frames of each alternating in one exporter run each
+    (one writer, written as fast as it goes: only the copy is timed, not the wait for a slot)."""
+    from .usd_export import UsdExporter
+
+    tmp = Path(tempfile.mkdtemp(prefix="pbf-warp-copy-", dir=directory))
+    per = {}
+    try:
+        for name, warp_arrays in (("two", False), ("one", True)):
+            src = SyntheticFrames(particle_count, warp_arrays=warp_arrays)
+            times = []
+            with UsdExporter(tmp / f"{name}.usd", fps=60, writers=1, queue_size=2) as usd:
+                for _ in range(max(frames, 2)):
+                    before = usd.timings.copy
+                    usd.write_frame(src)
+                    times.append(usd.timings.copy - before)
+                    src.step()
+            per[name] = 1e3 * float(np.median(times[1:]))  # the first sets the queue up
+            shutil.rmtree(usd.frames_dir, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return CopyCost(particle_count, per["two"], per["one"])
+
+
+@dataclass
+class WritersCost:
+    """With N writer processes: what they sustain, and what a solver faster than one writer pays per frame."""
+
+    writers: int
+    frames_per_s: float  # written and named by the root, the exporter alone (no solver), after the first frame
+    write_ms: float  # one frame's layer, in one writer (they compete for the cores)
+    solver_ms: float  # the device stand-in solver alone [ms per frame]
+    frame_ms: float  # its frame with export on: step + write_frame
+    wait_ms: float  # of which waiting for a free slot
+    loss_pct: float  # frame_ms against solver_ms
+
+
+def measure_writers(particle_count: int, counts=(1, 2, 4), frames: int = 10, directory=None, *,
+                    solver_ms: float | None = None) -> list[WritersCost]:
+    """For each writer count: (1) the exporter alone handing over frames as fast as the writers take them, (2) the
+    "device" stand-in solver (no core needed, as a GPU's) at `solver_ms` a frame (default: half of one writer's
+    time for a frame's layer, measured in (1) with the first count), slower than none of the writers together
+    should be. One slot per writer (QUEUE_DEPTH), so that a run of a few frames shows the steady state."""
+    from .usd_export import UsdExporter
+
+    frames = max(frames, 3)
+    tmp = Path(tempfile.mkdtemp(prefix="pbf-warp-writers-", dir=directory))
+    out = []
+    try:
+        alone = {}
+        for n in counts:
+            src = SyntheticFrames(particle_count, warp_arrays=True)
+            with UsdExporter(tmp / f"alone{n}.usd", fps=60, writers=n, queue_size=QUEUE_DEPTH) as usd:
+                usd.write_frame(src)
+                usd.flush()  # the writers' start and the static layer: once a run
+                t0 = time.perf_counter()
+                usd.timings = type(usd.timings)()
+                for _ in range(frames - 1):
+                    src.step()
+                    usd.write_frame(src)
+                usd.flush()
+                wall = time.perf_counter() - t0
+            alone[n] = ((frames - 1) / wall, 1e3 * usd.timings.write / usd.timings.frames)
+            shutil.rmtree(usd.frames_dir, ignore_errors=True)
+        if solver_ms is None:
+            solver_ms = 0.5 * alone[counts[0]][1]
+        launches = max(1, round(solver_ms * 1e-3 / LAUNCH_WAIT_S))
+        for n in counts:
+            off, _, _, _ = _timed_run(StandInSolver(particle_count, launches, SOLVER_DEVICE), frames, tmp, None)
+            steps, usd, _, _ = _timed_run(StandInSolver(particle_count, launches, SOLVER_DEVICE), frames, tmp,
+                                          "process", writers=n, queue_size=QUEUE_DEPTH)
+            t = usd.timings
+            base = 1e3 * float(np.mean(off))
+            frame = 1e3 * (sum(steps) + t.copy + t.wait) / len(steps)
+            out.append(WritersCost(writers=n, frames_per_s=alone[n][0], write_ms=alone[n][1], solver_ms=base,
+                                   frame_ms=frame, wait_ms=1e3 * t.wait / len(steps),
+                                   loss_pct=100.0 * (frame / base - 1.0)))
+            shutil.rmtree(usd.frames_dir, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
 def run(sizes, frames: int = 10, as_json: bool = False, directory=None, *,
         solver_ns_per_particle: float = 1000.0, rounds: int = 3) -> list[ExportCost]:
     results = []
@@ -221,6 +330,8 @@ def run(sizes, frames: int = 10, as_json: bool = False, directory=None, *,
               f"(a writer process takes one of them); medians of {rounds} rounds", flush=True)
     for n in sizes:
         r = measure(n, frames, directory, solver_ns_per_particle=solver_ns_per_particle, rounds=rounds)
+        r.copy = measure_copy(n, frames, directory)
+        r.by_writers = measure_writers(n, WRITER_COUNTS, frames, directory)
         results.append(r)
         if not as_json:
             print(f"{r.particles:>9d} particles  {r.mb_per_frame:6.1f} MB/frame  [{r.frames} frames a run]", flush=True)
@@ -232,6 +343,14 @@ def run(sizes, frames: int = 10, as_json: bool = False, directory=None, *,
                           f"ms ({c.loss_pct:+5.1f} %, rounds {c.loss_range[0]:+.0f} to {c.loss_range[1]:+.0f} %); "
                           f"writer {c.write_ms:6.1f} ms/frame (max {c.write_max_ms:.0f}), start-up {c.startup_ms:.0f} ms",
                           flush=True)
+            print(f"  simulation thread's copy per frame: positions()/velocities()/densities() then into the slot "
+                  f"{r.copy.two_copies_ms:6.1f} ms, export_arrays() by wp.copy straight into it "
+                  f"{r.copy.one_copy_ms:6.1f} ms", flush=True)
+            for w in r.by_writers:
+                print(f"  {w.writers} writer process(es): sustain {w.frames_per_s:5.1f} frames/s (a layer "
+                      f"{w.write_ms:6.1f} ms in one writer); device stand-in solver at {w.solver_ms:6.1f} ms/frame: "
+                      f"frame {w.frame_ms:6.1f} ms ({w.loss_pct:+6.1f} %), of which waiting for a slot "
+                      f"{w.wait_ms:6.1f} ms", flush=True)
     if as_json:
         print(json.dumps([asdict(r) for r in results], indent=2))
     return results
