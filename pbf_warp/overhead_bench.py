@@ -61,6 +61,7 @@ class OverheadResult:
     substeps_per_frame: int
     ms_per_frame: dict  # configuration -> median ms per frame
     overhead_percent: dict  # configuration -> percent over bare
+    export_writers: int = 1  # the writer processes of the export configuration (UsdExporter's default)
 
 
 def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
@@ -95,6 +96,7 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
         substeps_per_frame=max(substeps),
         ms_per_frame=med,
         overhead_percent={k: 100.0 * (v / med["bare"] - 1.0) for k, v in med.items() if k != "bare"},
+        export_writers=exporter.writers,
     )
 
 
@@ -108,7 +110,8 @@ def run(sizes, device, frames: int = 10, as_json: bool = False) -> list[Overhead
             print(f"{r.particles:>9d} particles  [{r.device}, {r.substeps_per_frame} substeps/frame, median of "
                   f"{r.frames} frames each, round-robin]  bare {ms['bare']:.2f} ms/frame  "
                   f"materials {ms['materials']:.2f} ({r.overhead_percent['materials']:+.1f} %)  "
-                  f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %)", flush=True)
+                  f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %, {r.export_writers} writer "
+                  f"process(es))", flush=True)
     if as_json:
         print(json.dumps([asdict(r) for r in results], indent=2))
     return results

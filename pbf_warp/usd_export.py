@@ -42,13 +42,17 @@ small size however long the run, so rewriting it each frame costs the same at fr
 Files are not fsynced: this covers the process dying, not the machine losing power.
 
 **Bounded memory, apart from the simulation.** ``write_frame`` reads the simulator's arrays between frames and
-copies them into one of ``queue_size`` slots of shared memory; a writer process (``pbf_warp.usd_writer``) builds
-the frame's layer from the slot, hands the slot back, and writes the layer and the root, so that OpenUSD, which
-holds the GIL of the process it runs in while it serialises a layer, never holds the simulation's. When the
-writer falls behind, ``write_frame`` waits for a free slot, so a run of any length holds the slots, the frame
-being written and the copies being read, and nothing of a frame once it is on disk. The writer process ends when
-the exporter closes, and also when the simulation process dies, however it dies: it then writes every frame that
-had been handed to it and exits. ``writer="thread"`` runs the same writer in a thread of this process instead.
+copies each once (``Simulator.export_arrays()``, by ``wp.copy``) into one of ``writers x queue_size`` slots of
+shared memory; one of ``writers`` writer processes (``pbf_warp.usd_writer``) builds the frame's layer from the
+slot, hands the slot back, and writes the layer, so that OpenUSD, which holds the GIL of the process it runs in
+while it serialises a layer, never holds the simulation's. Layers are independent files, so the writers write
+several frames at once, and finish them out of order: writer 0 alone rewrites the root, and only up to the
+largest frame before which every frame is on disk (the others report each frame they finish to it). When the
+writers fall behind, ``write_frame`` waits for a free slot, so a run of any length holds the slots and the frames
+being written, and nothing of a frame once it is on disk. The writer processes end when the exporter closes, and
+also when the simulation process dies, however it dies: they then write every frame that had been handed to
+them, writer 0 names them once the others have ended, and they exit. ``writer="thread"`` runs the same writers
+in threads of this process instead.
 
 ``flatten(src, dst)`` composes such a stage into one self-contained ``.usdc`` with ordinary time samples, for
 applications that handle value clips poorly (that needs the whole animation in memory at once).
@@ -375,6 +379,7 @@ class UsdExporter:
         into it. On the first frame also ``sim.particle_radius``, ``sim.material_ids()``, ``sim.material_names``
         and ``sim.scene``. Waits only when every slot is taken (the writers fell behind).
         """
+        self._raise_writer_error()  # the writers stopped after an error (they were closed when it was raised)
         if not self.is_open:
             raise RuntimeError("UsdExporter is not open: use it as a context manager or call open() first")
         self._take_replies()
@@ -444,6 +449,7 @@ class UsdExporter:
     def flush(self):
         """Wait until every frame handed over so far is on disk and named by the root layer (or the writer
         failed: then raise its error)."""
+        self._raise_writer_error()
         if not self.is_open:
             return
         while self.frames_written < self._frames_before + self._frames_handed and self._error is None:

@@ -283,13 +283,15 @@ class FrameQueue:
     def close(self):
         """Ask the writers to finish what they were sent, wait for them, and free everything."""
         try:
-            if self.died is None:
-                if self._region is not None and not self._setup_sent:
-                    for w in self.writers:
-                        self._post(w, self._layout_msg)
-                    self._setup_sent = True
-                for w in self.writers:
-                    self._post(w, ("close",))
+            for w in self.writers:  # every writer still there, also when another one died
+                if w.died is None and not w.closed:
+                    try:
+                        if self._region is not None and not self._setup_sent:
+                            w.send.send(self._layout_msg)
+                        w.send.send(("close",))
+                    except OSError:
+                        self._writer_gone(w)
+            self._setup_sent = True
             while any(not w.closed and w.died is None for w in self.writers):
                 self.poll(PARENT_CHECK_S)
         finally:

@@ -307,12 +307,13 @@ def test_particle_count_is_fixed(tmp_path):
             usd.write_frame(SyntheticFrames(60), time_code=1)
 
 
-@pytest.mark.parametrize("writer", ["process", "thread"])
-def test_a_writer_error_reaches_the_caller_and_keeps_earlier_frames(tmp_path, writer):
-    # a real error in the writer: a folder stands where frame 3's layer must go, so renaming it into place fails
+@pytest.mark.parametrize("writer, writers", [("process", 1), ("thread", 1), ("process", 3)])
+def test_a_writer_error_reaches_the_caller_and_keeps_earlier_frames(tmp_path, writer, writers):
+    # a real error in the writer: a folder stands where frame 3's layer must go, so renaming it into place fails;
+    # with three writers the others go on with frames 4, 5, ... but the root never names them
     path = tmp_path / "e.usd"
     src = SyntheticFrames(50)
-    usd = pbf.UsdExporter(path, fps=24, queue_size=1, writer=writer)
+    usd = pbf.UsdExporter(path, fps=24, queue_size=1, writer=writer, writers=writers)
     with pytest.raises(usd_export.ExportError, match="Is a directory") as caught:
         with usd:
             (usd_export.frames_dir(path) / "frame.000003.usdc").mkdir()
@@ -322,6 +323,8 @@ def test_a_writer_error_reaches_the_caller_and_keeps_earlier_frames(tmp_path, wr
     cause = caught.value.__cause__
     assert isinstance(cause, IsADirectoryError) and cause.filename.endswith("frame.000003.usdc")  # what the CLI prints
     assert "after 3 frame(s)" in str(caught.value)
+    with pytest.raises(usd_export.ExportError, match="stopped after an error"):
+        usd.write_frame(src)  # the writers are closed: nothing more is written
     stage = Usd.Stage.Open(str(path))
     assert _fluid(stage).GetPointsAttr().GetTimeSamples() == [0.0, 1.0, 2.0]
     assert not list(tmp_path.rglob(".tmp-*"))  # the layer that could not be renamed was removed
