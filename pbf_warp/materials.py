@@ -33,6 +33,10 @@ class Material:
         surface tension and adhesion for SPH fluids", Eq. (1), per unit mass and with the neighbour's volume in
         place of its mass): a_i = -kappa sum_j V_j C(|x_ij|) x_ij / |x_ij| over neighbours of the same material,
         C their spline [1/m^3]. 0 disables it.
+    surface_tension: sigma [N/m], the physical alternative to cohesion: when set, kappa is derived from it at the
+        scene's smoothing radius h (cohesion_for_surface_tension), so the same sigma holds at every resolution.
+        Cohesion acts between particles of the same material, so sigma is the material's tension against
+        whatever is not itself: the air, or an immiscible fluid beside it. None: kappa is `cohesion`.
         viscosity, vorticity and cohesion act on fluids only: a rigid material's are not used (a fluid beside a
         body takes half its own XSPH coefficient for the pair).
     scorr_k, scorr_n, scorr_dq: the artificial pressure s_corr of Eq. (13) for this material: strength k [-],
@@ -51,6 +55,7 @@ class Material:
     viscosity: float = 0.01
     vorticity: float = 0.01
     cohesion: float = 0.0
+    surface_tension: float | None = None
     scorr_k: float | None = None
     scorr_n: float | None = None
     scorr_dq: float | None = None
@@ -69,8 +74,12 @@ BUILTIN_MATERIALS: dict[str, Material] = {
     for m in (
         # water at 20 C: 998 kg/m^3, rounded
         Material("water", FLUID, density=1000.0, viscosity=0.01, vorticity=0.01, color=(0.2, 0.45, 0.9)),
-        # vegetable oil: ~910 kg/m^3 and some 60 times water's dynamic viscosity; XSPH c five times water's
-        Material("oil", FLUID, density=900.0, viscosity=0.05, vorticity=0.005, color=(0.85, 0.7, 0.2)),
+        # vegetable oil: ~910 kg/m^3 and some 60 times water's dynamic viscosity; XSPH c five times water's.
+        # Oil and water do not mix: their interfacial tension (0.02-0.03 N/m; oil against air ~0.032 N/m) keeps a
+        # body of oil whole. PBF's density constraint resists only compression, so without it nothing holds an
+        # oil particle to the rest of its oil, and single particles are left behind in the water (issue 4)
+        Material("oil", FLUID, density=900.0, viscosity=0.05, vorticity=0.005, surface_tension=0.03,
+                 color=(0.85, 0.7, 0.2)),
         # milk tea: water with milk solids and sugar, ~1030 kg/m^3, a little thicker than water
         Material("milk_tea", FLUID, density=1030.0, viscosity=0.02, vorticity=0.01, color=(0.78, 0.62, 0.45)),
         # expanded polystyrene beads: 30-50 kg/m^3
@@ -85,6 +94,28 @@ BUILTIN_MATERIALS: dict[str, Material] = {
 def builtin_material(name: str, **changes) -> Material:
     """A copy of a built-in material with some fields changed."""
     return replace(BUILTIN_MATERIALS[name], **changes)
+
+
+# sigma = SURFACE_TENSION_PER_COHESION rho0 kappa h^2 for Akinci et al. 2013's cohesion spline C (kernels/sph.py).
+# The spline is a pair force F(r) = m_i kappa V_j C(r) between particles of number density n = 1/V, i.e. a pair
+# potential phi(r) = -rho0 V^2 kappa int_r^h C. The tension of a flat surface of such a medium (half the work per
+# unit area of parting two half-spaces; Kirkwood & Buff 1949, continuum form) is
+#   sigma = -(pi n^2 / 2) int_0^h r^3 phi(r) dr = (pi rho0 kappa / 8) int_0^h r^4 C(r) dr   (by parts)
+# and with C's coefficient 32 / (pi h^9) the integral is exactly (21 / 28160) (32 / pi) h^2.
+SURFACE_TENSION_PER_COHESION = 21.0 / 7040.0  # [-]
+
+
+def cohesion_for_surface_tension(sigma: float, density: float, h: float) -> float:
+    """The cohesion kappa [m/s^2] that gives a surface tension sigma [N/m] to a fluid of rest density [kg/m^3]
+    at smoothing radius h [m]: kappa = sigma / (SURFACE_TENSION_PER_COHESION rho0 h^2)."""
+    return sigma / (SURFACE_TENSION_PER_COHESION * density * h * h)
+
+
+def material_cohesion(m: Material, h: float) -> float:
+    """kappa [m/s^2] of a material at smoothing radius h [m]: from its surface_tension when set, else its cohesion."""
+    if m.surface_tension is not None:
+        return cohesion_for_surface_tension(m.surface_tension, m.density, h)
+    return m.cohesion
 
 
 def speed_colors(speed: np.ndarray, speed_max: float) -> tuple[np.ndarray, np.ndarray]:

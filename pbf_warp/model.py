@@ -15,7 +15,7 @@ import warp as wp
 from .kernels.boundary import COLLIDER_BOX, COLLIDER_SPHERE, Boundary, Collider, Domain
 from .kernels.pbf import Particles
 from .kernels.rigid import Bodies
-from .materials import RIGID
+from .materials import RIGID, material_cohesion
 from .scene import Scene, SceneError
 from .sph import KernelCoefficients, RestLattice, edge_tables, poly6, wall_tables
 
@@ -106,7 +106,8 @@ class Model:
         fluid = [0.0 if m.kind == RIGID else 1.0 for m in self.materials]
         self.material_viscosity = wp.array([m.viscosity * f for m, f in zip(self.materials, fluid)], dtype=float, device=d)
         self.material_vorticity = wp.array([m.vorticity * f for m, f in zip(self.materials, fluid)], dtype=float, device=d)
-        self.material_cohesion = wp.array([m.cohesion * f for m, f in zip(self.materials, fluid)], dtype=float, device=d)
+        self.material_cohesion = wp.array([material_cohesion(m, self.smoothing_radius) * f
+                                           for m, f in zip(self.materials, fluid)], dtype=float, device=d)
         scorr = np.array([self._scorr_constants(m, scene.simulation) for m in self.materials], dtype=np.float64)
         self.material_scorr_k = wp.array(scorr[:, 0].astype(np.float32), dtype=float, device=d)
         self.material_scorr_n = wp.array(scorr[:, 1].astype(np.float32), dtype=float, device=d)

@@ -371,8 +371,8 @@ def _parse_particles(c: _Checker, raw: dict) -> ParticleParams:
     return ParticleParams(radius=radius, smoothing_radius=h)
 
 
-_MATERIAL_KEYS = {"kind", "density", "viscosity", "vorticity", "cohesion", "scorr_k", "scorr_n", "scorr_dq", "color",
-                  "color_scheme", "speed_max", "opacity"}
+_MATERIAL_KEYS = {"kind", "density", "viscosity", "vorticity", "cohesion", "surface_tension", "scorr_k", "scorr_n",
+                  "scorr_dq", "color", "color_scheme", "speed_max", "opacity"}
 
 
 def _parse_materials(c: _Checker, raw: dict) -> dict[str, Material]:
@@ -385,13 +385,22 @@ def _parse_materials(c: _Checker, raw: dict) -> dict[str, Material]:
         color = c.vec3(entry, p, "color", base.color)
         if any(not 0.0 <= v <= 1.0 for v in color):
             c.fail(p + "color", f"components must be in [0, 1], got {list(color)}")
+        # kappa is given either directly (cohesion) or through sigma (surface_tension); one replaces the other
+        if "cohesion" in entry and "surface_tension" in entry:
+            c.fail(p + "surface_tension", "give cohesion [m/s^2] or surface_tension [N/m], not both")
+        cohesion = _num(c, entry, p, "cohesion", base.cohesion, _non_negative)
+        surface_tension = None if "cohesion" in entry else base.surface_tension
+        surface_tension = _num(c, entry, p, "surface_tension", surface_tension, _non_negative)
+        if "surface_tension" in entry:
+            cohesion = 0.0
         materials[name] = Material(
             name=name,
             kind=c.string(entry, p, "kind", base.kind, choices=(FLUID, RIGID)),
             density=_num(c, entry, p, "density", base.density, _positive),
             viscosity=_num(c, entry, p, "viscosity", base.viscosity, (lambda v: 0 <= v <= 1, "in [0, 1]")),
             vorticity=_num(c, entry, p, "vorticity", base.vorticity, _non_negative),
-            cohesion=_num(c, entry, p, "cohesion", base.cohesion, _non_negative),
+            cohesion=cohesion,
+            surface_tension=surface_tension,
             scorr_k=_num(c, entry, p, "scorr_k", base.scorr_k, _non_negative),
             scorr_n=_num(c, entry, p, "scorr_n", base.scorr_n, _positive),
             scorr_dq=_num(c, entry, p, "scorr_dq", base.scorr_dq, (lambda v: 0 < v < 1, "in (0, 1)")),

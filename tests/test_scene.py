@@ -156,3 +156,21 @@ def test_override_values_parse_as_toml():
     assert parse_override_value("0.5") == 0.5
     assert parse_override_value("[0, -1, 0]") == [0, -1, 0]
     assert parse_override_value("water") == "water"
+
+
+def test_surface_tension_gives_the_cohesion(tmp_path):
+    from pbf_warp.materials import SURFACE_TENSION_PER_COHESION, material_cohesion
+
+    s = pbf.load_scene(write(tmp_path, GOOD + "\n[materials.water]\nsurface_tension = 0.072\n"))
+    water, oil = s.materials["water"], s.materials["oil"]
+    assert water.surface_tension == 0.072 and water.cohesion == 0.0
+    h = 0.04
+    # sigma = (21 / 7040) rho0 kappa h^2 (materials.py), both ways
+    assert material_cohesion(water, h) == pytest.approx(0.072 / (21.0 / 7040.0 * 1000.0 * h * h))
+    assert SURFACE_TENSION_PER_COHESION * oil.density * material_cohesion(oil, h) * h * h == pytest.approx(0.03)
+    # a cohesion given replaces the built-in's surface tension, and the two together are an error
+    s = pbf.load_scene(write(tmp_path, GOOD + "\n[materials.oil]\ncohesion = 5.0\n", "c.toml"))
+    assert s.materials["oil"].surface_tension is None and material_cohesion(s.materials["oil"], h) == 5.0
+    both = write(tmp_path, GOOD + "\n[materials.oil]\ncohesion = 5.0\nsurface_tension = 0.03\n", "d.toml")
+    with pytest.raises(pbf.SceneError, match="materials.oil.surface_tension"):
+        pbf.load_scene(both)
