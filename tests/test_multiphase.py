@@ -122,7 +122,12 @@ def test_heavy_fluid_above_light_inverts():
     x = sim.positions()
     below = (x[heavy, 1] < np.median(x[~heavy, 1])).mean()
     print(f"heavy fluid below the light one's median height: {100 * below:.1f} %")
-    # the heavy fluid's mean height ends 1.7 spacings below the light one's (it started 5 above); the margin was
-    # 2 spacings before the container's edges gained their density term, and is 1 spacing now
+    # the heavy fluid's mean height ends 1.7 spacings below the light one's at 4 s (it started 5 above), 1.8 at 6 s
+    # and 1.84 at 10 s, settled: the margin of 2 spacings is not reached. What holds it: no heavy particle ever
+    # reaches the floor layer, which stays water (50 particles at 10 s); that layer is held flat at y = r by the
+    # collision clamp and is not exchanged, as under the boba in test_rigid. Mirroring the pressure at the walls
+    # (2 lambda_i grad phi in compute_delta_and_collide) frees it (4.5 spacings, 100 % below at 4 s) but makes
+    # water at rest boil (test_rest fails; with lambda's denominator made consistent, an RMS speed 7.9 times its
+    # bound), so that is not done and the margin stays 1 spacing
     assert x[heavy, 1].mean() < x[~heavy, 1].mean() - 1 * S
     assert below >= 0.9

@@ -74,8 +74,13 @@ def test_styrofoam_floats_high_and_boba_rests_on_the_floor():
     body = boba.body_ids() >= 0
     x = boba.positions()[body]
     print(f"boba ball: lowest particle {x[:, 1].min() / R:.2f} r above the floor")
-    # at the bottom, at rest: on the floor or on the last lattice layer of water above it (a single layer of
-    # particles caught under a body only 15 % heavier than the water is not squeezed out at this resolution)
+    # at the bottom, at rest: on the floor or on the last lattice layer of water above it. Known, not fixed: that
+    # layer is not squeezed out. The floor layer is held flat at y = r by the collision clamp, which carries the
+    # ball's weight without raising the layer's density, so the water under the ball reads less pressure than the
+    # floor layer beside it (m lambda 1.97e-7 against 2.33e-7 at 2 s) and is pushed in, not out. Measured in this
+    # pool: balls of 1300 and 1600 kg/m^3 stay on the layer too (1.6 r and 1.3 r above it), 2000 squeezes through;
+    # under 12 layers of water instead of 8, 1150 is still 3.6 r up at 2 s; 8 iterations, 8 substeps, no warm start, no
+    # s_corr, or the ball shifted by half a site change nothing (2.8-3.0 r)
     assert x[:, 1].min() < 3.5 * R
     assert np.abs(boba.velocities()[body]).max() < 0.05
 
