@@ -75,9 +75,8 @@ BUILTIN_MATERIALS: dict[str, Material] = {
         # water at 20 C: 998 kg/m^3, rounded
         Material("water", FLUID, density=1000.0, viscosity=0.01, vorticity=0.01, color=(0.2, 0.45, 0.9)),
         # vegetable oil: ~910 kg/m^3 and some 60 times water's dynamic viscosity; XSPH c five times water's.
-        # Oil and water do not mix: their interfacial tension (0.02-0.03 N/m; oil against air ~0.032 N/m) keeps a
-        # body of oil whole. PBF's density constraint resists only compression, so without it nothing holds an
-        # oil particle to the rest of its oil, and single particles are left behind in the water (issue 4)
+        # Oil and water do not mix: their interfacial tension (0.02-0.03 N/m; oil against air ~0.032 N/m) holds a
+        # body of oil together, which PBF's density constraint, resisting only compression, does not do
         Material("oil", FLUID, density=900.0, viscosity=0.05, vorticity=0.005, surface_tension=0.03,
                  color=(0.85, 0.7, 0.2)),
         # milk tea: water with milk solids and sugar, ~1030 kg/m^3, a little thicker than water

@@ -67,7 +67,7 @@ def test_cohesion_rounds_a_cube_into_one_drop(sigma):
           f"cube-ness {100 * rounder:.0f} % of the way to a sphere's")
     assert _clusters(x, sim.model.smoothing_radius) == 1  # one body of liquid: nothing torn off
     if sigma:
-        # surface tension pulls the corners in (measured at 2 s: 68 % and 82 %)
+        # surface tension pulls the corners in (measured at 2 s: 63 % and 69 %)
         assert towards_sphere > 0.5 and rounder > 0.5
         # and rounds the cube rather than crushing it: the density solve holds the volume. The interior ends a little
         # under-dense (973 kg/m^3 measured): the flow leaves the lattice disordered and PBF's constraint, which
@@ -75,7 +75,7 @@ def test_cohesion_rounds_a_cube_into_one_drop(sigma):
         ball = (3.0 * n * S**3 / (4.0 * np.pi)) ** (1.0 / 3.0)
         inner = np.linalg.norm(x - x.mean(0), axis=1) < ball - sim.model.smoothing_radius  # a full neighbourhood
         assert inner.sum() > 50
-        assert 0.95 < np.mean(sim.solver.density.numpy()[inner]) / 1000.0 < 1.01
+        assert 0.95 < np.mean(sim.densities()[inner]) / 1000.0 < 1.01
     else:
         # a cube at rest without cohesion is an equilibrium (PBF's constraint only resists compression): it keeps
         # its shape, so the rounding above is the cohesion's doing

@@ -90,9 +90,10 @@ def layered():
     # With a film of one particle (below=1) the block's bottom layer stays behind on the floor: the film under the
     # block is pressed flat by the weight of the water above and does not move at all in the first 1.5 s, so no
     # water gets in under that layer, and a light particle caught in PBF's compressed rest lattice feels a
-    # buoyancy (0.1 g) too weak to break out. 15 of the 96 oil particles stay there (84 % above the median at
-    # 10 s, 87 % at 15 s; oil's surface tension, or up to 6 times it, gives 86-94 %, noisily); with the film
-    # two particles thick, 99 % (one particle) ends above it
+    # buoyancy (0.1 g) too weak to break out. Before the particles were sorted by cell, 15 of the 96 oil particles
+    # stayed there without surface tension (84 % above the median at 10 s, 87.5 % at 15 s), and 86-94 % with
+    # kappa from 0.6 to 6 times oil's, noisily; on the sorted solver with oil's surface tension, 91.7 % at 10 and
+    # 15 s. With the film two particles thick, 97.9 % (100 % without surface tension)
     sim = pbf.Simulator(oil_under_water(below=2), device="cpu")
     oil = np.array(sim.material_names)[sim.material_ids()] == "oil"
     y0 = sim.positions()[:, 1]
@@ -122,8 +123,8 @@ def test_heavy_fluid_above_light_inverts():
     x = sim.positions()
     below = (x[heavy, 1] < np.median(x[~heavy, 1])).mean()
     print(f"heavy fluid below the light one's median height: {100 * below:.1f} %")
-    # the heavy fluid's mean height ends 1.7 spacings below the light one's at 4 s (it started 5 above), 1.8 at 6 s
-    # and 1.84 at 10 s, settled: the margin of 2 spacings is not reached. What holds it: no heavy particle ever
+    # the heavy fluid's mean height ends 1.78 spacings below the light one's at 4 s (it started 5 above), 1.89 at
+    # 6 s and 1.90 at 10 s, settled: the margin of 2 spacings is not reached. What holds it: no heavy particle ever
     # reaches the floor layer, which stays water (50 particles at 10 s); that layer is held flat at y = r by the
     # collision clamp and is not exchanged, as under the boba in test_rigid. Mirroring the pressure at the walls
     # (2 lambda_i grad phi in compute_delta_and_collide) frees it (4.5 spacings, 100 % below at 4 s) but makes
