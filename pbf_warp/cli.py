@@ -41,7 +41,8 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="what materials and USD export add per frame over the bare solver (default sizes: 64k on the "
                         "CPU, 1M on CUDA)")
     b.add_argument("--frames", type=int, default=10,
-                   help="frames written per size with --export, or timed per configuration with --overhead (default: 10)")
+                   help="frames written per size with --export, or per timed block of each configuration with --overhead "
+                        "(default: 10)")
     f = sub.add_parser("flatten", help="compose a stage written by 'run' into one self-contained .usdc")
     f.add_argument("stage", help="the root layer written by 'run', e.g. out/dam_break.usd")
     f.add_argument("--out", default=None, help="output .usdc (default: <stage>.flat.usdc beside it)")

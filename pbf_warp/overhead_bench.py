@@ -8,10 +8,12 @@ Three simulations of the standard block (pbf_warp.bench.standard_scene), each at
   s_corr), so the solve takes its multi-material terms;
 - ``export``: the bare scene, every frame handed to a UsdExporter writing into a temporary folder.
 
-Their frames are timed round-robin (a frame of each in turn, after a warm-up), so that the load of a shared
-machine falls on all three alike, and the median frame of each is compared with the bare one's. The frame time
-is what the simulating thread spends: Simulator.step and, with export, UsdExporter.write_frame (the layer
-itself is written beside it, see pbf_warp.usd_export).
+They are timed in rounds: in each round every configuration runs a block of frames in turn, so that the load
+of a shared machine falls on all three alike, and the median block of each (ms per frame) is compared with the
+bare one's. A block's time is what the simulating thread spends — Simulator.step and, with export,
+UsdExporter.write_frame — plus, for export, the wait at the end of the block until the writers have put every
+frame of the block on disk (UsdExporter.flush): so a writer slower than the solver shows as the cost it is, and
+no writer is still busy while the next configuration is timed.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from .scene import scene_from_dict
 from .simulator import Simulator
 
 WARMUP_FRAMES = 3
+ROUNDS = 3
 
 
 def _scene(particle_count: int, materials: bool):
@@ -73,19 +76,23 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
         raise RuntimeError(f"the configurations hold different particle counts: {counts}")
     from .usd_export import UsdExporter
 
-    times = {k: [] for k in sims}
+    times = {k: [] for k in sims}  # ms per frame of each block
     with tempfile.TemporaryDirectory(prefix="pbf-warp-overhead-") as tmp:
         with UsdExporter(Path(tmp) / "overhead.usd", fps=sims["export"].scene.simulation.fps) as exporter:
-            for f in range(WARMUP_FRAMES + frames):
+            for r in range(ROUNDS + 1):  # round 0 warms up (compiles, captures the graphs, starts the writers)
                 for name, sim in sims.items():
+                    block = WARMUP_FRAMES if r == 0 else frames
                     wp.synchronize_device(device)
                     t0 = time.perf_counter()
-                    sim.step()
+                    for _ in range(block):
+                        sim.step()
+                        if name == "export":
+                            exporter.write_frame(sim)
                     if name == "export":
-                        exporter.write_frame(sim)
+                        exporter.flush()
                     wp.synchronize_device(device)
-                    if f >= WARMUP_FRAMES:
-                        times[name].append(time.perf_counter() - t0)
+                    if r > 0:
+                        times[name].append((time.perf_counter() - t0) / block)
     med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
     substeps = {s.substep_history[-1] for s in sims.values()}
     return OverheadResult(
@@ -106,7 +113,7 @@ def run(sizes, device, frames: int = 10, as_json: bool = False) -> list[Overhead
         if not as_json:
             ms = r.ms_per_frame
             print(f"{r.particles:>9d} particles  [{r.device}, {r.substeps_per_frame} substeps/frame, median of "
-                  f"{r.frames} frames each, round-robin]  bare {ms['bare']:.2f} ms/frame  "
+                  f"{ROUNDS} rounds of {r.frames} frames each]  bare {ms['bare']:.2f} ms/frame  "
                   f"materials {ms['materials']:.2f} ({r.overhead_percent['materials']:+.1f} %)  "
                   f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %)", flush=True)
     if as_json:
