@@ -2,9 +2,6 @@
 
 import numpy as np
 import pytest
-import scipy.sparse as sparse
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 import pbf_warp as pbf
 from pbf_warp.scene import scene_from_dict
@@ -46,8 +43,16 @@ def _shape(x):
 
 
 def _clusters(x, h):
-    i, j = np.array(sorted(cKDTree(x).query_pairs(h))).T
-    return connected_components(sparse.coo_matrix((np.ones(len(i)), (i, j)), shape=(len(x),) * 2), directed=False)[0]
+    """Number of groups of particles linked by pairs closer than h (brute force over a few hundred particles):
+    each particle takes the smallest label among itself and its neighbours until no label changes."""
+    x = x.astype(np.float64)
+    linked = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1) < h * h
+    label = np.arange(len(x))
+    while True:
+        new = np.where(linked, label[None, :], len(x)).min(1)
+        if np.array_equal(new, label):
+            return len(np.unique(label))
+        label = new
 
 
 @pytest.mark.parametrize("sigma", [0.072, None])
