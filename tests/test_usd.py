@@ -375,3 +375,25 @@ def test_material_opacity_is_exported_as_display_opacity(tmp_path):
     assert alpha.shape == (sim.particle_count,)
     np.testing.assert_allclose(alpha[tea], 0.25, atol=1e-6)
     assert np.all((alpha[~tea] > 0.0) & (alpha[~tea] <= 1.0)) and np.any(alpha[~tea] != 0.25)
+
+
+def test_write_frame_copies_the_simulators_arrays_once_and_leaves_them_alone(tmp_path):
+    # Simulator.export_arrays() hands the exporter the State's own Warp arrays: write_frame copies them straight
+    # into its slot (one copy each, no numpy copy first) and writes nothing back; the run goes on bit for bit as
+    # one that exports nothing
+    a = pbf.Simulator(_mixed_scene(), device="cpu")
+    b = pbf.Simulator(_mixed_scene(), device="cpu")
+    arrays = a.export_arrays()
+    assert arrays["x"] is a.state.particle_x and arrays["rho"] is a.solver.density  # not copies
+    with pbf.UsdExporter(tmp_path / "once.usd", fps=FPS, writers=2) as usd:
+        for _ in range(3):
+            a.step()
+            b.step()
+            before = a.positions(), a.velocities(), a.densities()
+            usd.write_frame(a)
+            assert all(np.array_equal(x, y) for x, y in zip(before, (a.positions(), a.velocities(), a.densities())))
+        assert usd._slot_arrays  # the Warp path was taken: slots wrapped as Warp CPU arrays
+    assert np.array_equal(a.positions(), b.positions()) and np.array_equal(a.velocities(), b.velocities())
+    stage = Usd.Stage.Open(str(tmp_path / "once.usd"))
+    pts = _fluid(stage)
+    assert np.array_equal(np.asarray(pts.GetPointsAttr().Get(3), np.float32), a.positions())
