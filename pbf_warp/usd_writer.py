@@ -400,9 +400,7 @@ def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, hand
     if seq_fd >= 0:
         seq = Connection(seq_fd, writable=False) if sequencer else Connection(seq_fd, readable=False)
     order = _Sequencer() if sequencer else None
-    module, _, factory = handler_spec.partition(":")
-    factory = getattr(importlib.import_module(module), factory)
-    handler = region = None
+    handler = region = factory = None
     failed = False
 
     def finished(k, header):
@@ -427,6 +425,12 @@ def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, hand
     others_open = sequencer and seq is not None  # writers that may still report finished frames
     closing = False
     try:
+        try:
+            module, _, name = handler_spec.partition(":")
+            factory = getattr(importlib.import_module(module), name)
+        except BaseException as e:  # reported at the first frame; the loop goes on so that close() is answered
+            failed = True
+            reply(("error", _picklable(e)))
         while main_open or others_open:
             conns = ([recv] if main_open else []) + ([seq] if others_open else [])
             ready = wait(conns, PARENT_CHECK_S if parent is not None else None)
@@ -454,7 +458,8 @@ def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, hand
                 _, config, size, static, slots, header = msg
                 region = _Region(fd, size, static, slots)
                 try:
-                    handler = factory(config, region.static, header)
+                    if not failed:
+                        handler = factory(config, region.static, header)
                 except BaseException as e:
                     failed = True
                     reply(("error", _picklable(e)))
