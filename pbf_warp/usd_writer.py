@@ -401,11 +401,12 @@ def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, hand
         seq = Connection(seq_fd, writable=False) if sequencer else Connection(seq_fd, readable=False)
     order = _Sequencer() if sequencer else None
     handler = region = factory = None
-    failed = False
+    failed = False  # this writer met an error: it writes no more frames
+    announcing = True  # the sequencer goes on naming the frames before a failed one, unless advance() failed
 
     def finished(k, header):
         """Frame k is on disk: the sequencer announces what is finished in order; a writer tells the sequencer."""
-        nonlocal failed
+        nonlocal announcing
         if not sequencer:
             try:
                 seq.send(("finished", k, header))
@@ -414,11 +415,11 @@ def _serve(recv: Connection, send: Connection, fd: int, parent: int | None, hand
             return
         order.finish(k, header)
         last = order.advance()
-        if last is not None and not failed:
+        if last is not None and announcing and handler is not None:
             try:
                 reply(("advanced", order.count, handler.advance(last, order.count)))
             except BaseException as e:
-                failed = True
+                announcing = False
                 reply(("error", _picklable(e)))
 
     main_open = True  # the simulation side may send more
