@@ -260,10 +260,15 @@ class Simulator:
         """Density [kg/m^3] from the last constraint evaluation (walls included), shape (N,)."""
         return self.solver.density.numpy().copy()
 
-    def export_arrays(self) -> dict:
+    def export_arrays(self) -> dict | None:
         """The Warp arrays that UsdExporter copies once a frame, straight into its shared memory (not copies: read
         them between steps, never write them): ``x`` positions [m] and ``v`` velocities [m/s] (N, vec3), ``rho``
-        densities [kg/m^3] (N,), in the order of positions()."""
+        densities [kg/m^3] (N,), the arrays positions() / velocities() / densities() copy. None where a subclass
+        gives those from elsewhere (DistributedSimulator: gathered from every rank): the exporter then reads them."""
+        cls = type(self)
+        if (cls.positions, cls.velocities, cls.densities) != (Simulator.positions, Simulator.velocities,
+                                                               Simulator.densities):
+            return None
         return {"x": self.state.particle_x, "v": self.state.particle_v, "rho": self.solver.density}
 
     def material_ids(self) -> np.ndarray:

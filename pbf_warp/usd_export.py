@@ -373,8 +373,8 @@ class UsdExporter:
     def write_frame(self, sim, time_code: int | None = None):
         """Hand the simulator's current state to the writers, at ``time_code`` (default: ``sim.frame``).
 
-        With a ``sim.export_arrays()`` (Simulator's: its Warp arrays of positions, velocities and densities, not
-        copies) each array is copied once, by ``wp.copy``, from the device straight into a free slot of the shared
+        Where ``sim.export_arrays()`` gives them (Simulator's: its Warp arrays of positions, velocities and
+        densities, not copies) each array is copied once, by ``wp.copy``, from the device straight into a free slot of the shared
         queue; otherwise ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy arrays) are copied
         into it. On the first frame also ``sim.particle_radius``, ``sim.material_ids()``, ``sim.material_names``
         and ``sim.scene``. Waits only when every slot is taken (the writers fell behind).
@@ -387,8 +387,9 @@ class UsdExporter:
         t = self._check_time(sim.frame if time_code is None else time_code)
         t0 = time.perf_counter()
         source = getattr(sim, "export_arrays", None)
-        if source is not None:  # Warp arrays, copied below, once a slot is free
-            arrays = dict(source())
+        arrays = source() if source is not None else None
+        if arrays is not None:  # Warp arrays, copied below, once a slot is free
+            arrays = dict(arrays)
         else:
             arrays = {"x": sim.positions(), "v": sim.velocities(), "rho": sim.densities()}
         n = len(arrays["x"])
