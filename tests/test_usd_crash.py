@@ -172,3 +172,28 @@ def test_ctrl_c_writes_the_frames_handed_over_and_exits_130(to, tmp_path):
     assert "kept" in err.decode()
     _check_stage(out, at_least=seen)
     assert not list(tmp_path.rglob(".tmp-*"))  # left cleanly: nothing half-written
+
+
+def test_a_killed_writer_of_several_is_an_error_and_the_stage_keeps_what_was_named(tmp_path):
+    from pbf_warp import usd_export
+
+    out = tmp_path / "one_down.usd"
+    src = SyntheticFrames(2000)
+    usd = usd_export.UsdExporter(out, fps=60, writers=3, queue_size=1)
+    with pytest.raises(usd_export.ExportError, match="writer process 1 ended unexpectedly \\(killed by SIGKILL\\)"):
+        with usd:
+            for _ in range(4):
+                usd.write_frame(src)
+                src.step()
+            usd.flush()
+            named = usd.frames_written
+            victim = usd._queue.writers[1].proc
+            os.kill(victim.pid, signal.SIGKILL)
+            victim.wait(timeout=30)
+            for _ in range(100):  # the next write_frame that hears of it raises
+                usd.write_frame(src)
+                src.step()
+    # the frames named before the kill are there, every one of them whole; the root names no frame of the
+    # killed writer's and none after it
+    _, _, end = _check_stage(out, at_least=named - 1, particle_count=2000)
+    assert end + 1 == usd.frames_written
