@@ -1,11 +1,13 @@
 """What materials and export add to a frame: ``pbf-warp bench --overhead``.
 
-Three simulations of the standard block (pbf_warp.bench.standard_scene), each at a fixed 4 substeps a frame
-(max_substeps = substeps, so the CFL rule cannot give one more work than another):
+Three simulations of the standard block (pbf_warp.bench.standard_scene) at rest in a tank of its own width
+(so the work per frame stays the same frame after frame: a released block soon moves faster than 4 substeps a
+frame allow at large sizes, and then each configuration does different work), each at a fixed 4 substeps a
+frame (max_substeps = substeps, so the CFL rule cannot give one more work than another):
 
 - ``bare``: water only, nothing written;
-- ``materials``: the same particles, the upper half of the block oil (another rest density, viscosity and
-  s_corr), so the solve takes its multi-material terms;
+- ``materials``: the same particles, the upper half of the block oil (another rest density, viscosity, s_corr
+  and surface tension) resting on the water, so the solve takes its multi-material terms;
 - ``export``: the bare scene, every frame handed to a UsdExporter writing into a temporary folder.
 
 They are timed in rounds: in each round every configuration runs a block of frames in turn, so that the load
@@ -43,7 +45,7 @@ def _scene(particle_count: int, materials: bool):
         "name": base.name + ("_materials" if materials else ""),
         "description": "standard benchmark block" + (", upper half oil" if materials else ""),
         "simulation": {"fps": 60, "substeps": 4, "max_substeps": 4, "iterations": 4},
-        "domain": {"lower": list(base.domain.lower), "upper": list(base.domain.upper)},
+        "domain": {"lower": list(base.domain.lower), "upper": [hi[0], base.domain.upper[1], hi[2]]},
         "particles": {"radius": RADIUS},
     }
     if materials:
