@@ -64,8 +64,11 @@ class OverheadResult:
     particles: int
     frames: int
     substeps_per_frame: int
-    ms_per_frame: dict  # configuration -> median ms per frame
-    overhead_percent: dict  # configuration -> percent over bare
+    ms_per_frame: dict  # configuration -> median wall ms per frame
+    overhead_percent: dict  # configuration -> percent over bare (wall)
+    cpu_ms_per_frame: dict  # configuration -> median CPU ms per frame of this process (a shared CPU's load
+    # lengthens wall time, not CPU time; the writer process's CPU time is not in it)
+    cpu_overhead_percent: dict
 
 
 def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
@@ -78,14 +81,15 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
         raise RuntimeError(f"the configurations hold different particle counts: {counts}")
     from .usd_export import UsdExporter
 
-    times = {k: [] for k in sims}  # ms per frame of each block
+    times = {k: [] for k in sims}  # wall ms per frame of each block
+    cpu = {k: [] for k in sims}  # this process's CPU ms per frame of each block (all its threads)
     with tempfile.TemporaryDirectory(prefix="pbf-warp-overhead-") as tmp:
         with UsdExporter(Path(tmp) / "overhead.usd", fps=sims["export"].scene.simulation.fps) as exporter:
             for r in range(ROUNDS + 1):  # round 0 warms up (compiles, captures the graphs, starts the writers)
                 for name, sim in sims.items():
                     block = WARMUP_FRAMES if r == 0 else frames
                     wp.synchronize_device(device)
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     for _ in range(block):
                         sim.step()
                         if name == "export":
@@ -95,7 +99,9 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
                     wp.synchronize_device(device)
                     if r > 0:
                         times[name].append((time.perf_counter() - t0) / block)
+                        cpu[name].append((time.process_time() - c0) / block)
     med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
+    med_cpu = {k: 1e3 * float(np.median(v)) for k, v in cpu.items()}
     substeps = {s.substep_history[-1] for s in sims.values()}
     return OverheadResult(
         device=f"{device.alias} ({device.name})",
@@ -104,6 +110,8 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
         substeps_per_frame=max(substeps),
         ms_per_frame=med,
         overhead_percent={k: 100.0 * (v / med["bare"] - 1.0) for k, v in med.items() if k != "bare"},
+        cpu_ms_per_frame=med_cpu,
+        cpu_overhead_percent={k: 100.0 * (v / med_cpu["bare"] - 1.0) for k, v in med_cpu.items() if k != "bare"},
     )
 
 
@@ -118,6 +126,10 @@ def run(sizes, device, frames: int = 10, as_json: bool = False) -> list[Overhead
                   f"{ROUNDS} rounds of {r.frames} frames each]  bare {ms['bare']:.2f} ms/frame  "
                   f"materials {ms['materials']:.2f} ({r.overhead_percent['materials']:+.1f} %)  "
                   f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %)", flush=True)
+            c = r.cpu_ms_per_frame
+            print(f"{'':>19}CPU time of this process: bare {c['bare']:.2f} ms/frame  materials {c['materials']:.2f} "
+                  f"({r.cpu_overhead_percent['materials']:+.1f} %)  export {c['export']:.2f} "
+                  f"({r.cpu_overhead_percent['export']:+.1f} %)", flush=True)
     if as_json:
         print(json.dumps([asdict(r) for r in results], indent=2))
     return results
