@@ -1,11 +1,13 @@
 """What materials and export add to a frame: ``pbf-warp bench --overhead``.
 
-Three simulations of the standard block (pbf_warp.bench.standard_scene), each at a fixed 4 substeps a frame
-(max_substeps = substeps, so the CFL rule cannot give one more work than another):
+Three simulations of the standard block (pbf_warp.bench.standard_scene) at rest in a tank of its own width
+(so the work per frame stays the same frame after frame: a released block soon moves faster than 4 substeps a
+frame allow at large sizes, and then each configuration does different work), each at a fixed 4 substeps a
+frame (max_substeps = substeps, so the CFL rule cannot give one more work than another):
 
 - ``bare``: water only, nothing written;
-- ``materials``: the same particles, the upper half of the block oil (another rest density, viscosity and
-  s_corr), so the solve takes its multi-material terms;
+- ``materials``: the same particles, the upper half of the block oil (another rest density, viscosity, s_corr
+  and surface tension) resting on the water, so the solve takes its multi-material terms;
 - ``export``: the bare scene, every frame handed to a UsdExporter writing into a temporary folder.
 
 They are timed in rounds: in each round every configuration runs a block of frames in turn, so that the load
@@ -43,7 +45,7 @@ def _scene(particle_count: int, materials: bool):
         "name": base.name + ("_materials" if materials else ""),
         "description": "standard benchmark block" + (", upper half oil" if materials else ""),
         "simulation": {"fps": 60, "substeps": 4, "max_substeps": 4, "iterations": 4},
-        "domain": {"lower": list(base.domain.lower), "upper": list(base.domain.upper)},
+        "domain": {"lower": list(base.domain.lower), "upper": [hi[0], base.domain.upper[1], hi[2]]},
         "particles": {"radius": RADIUS},
     }
     if materials:
@@ -62,8 +64,11 @@ class OverheadResult:
     particles: int
     frames: int
     substeps_per_frame: int
-    ms_per_frame: dict  # configuration -> median ms per frame
-    overhead_percent: dict  # configuration -> percent over bare
+    ms_per_frame: dict  # configuration -> median wall ms per frame
+    overhead_percent: dict  # configuration -> percent over bare (wall)
+    cpu_ms_per_frame: dict  # configuration -> median CPU ms per frame of this process (a shared CPU's load
+    # lengthens wall time, not CPU time; the writer processes' CPU time is not in it)
+    cpu_overhead_percent: dict
     export_writers: int = 1  # the writer processes of the export configuration (UsdExporter's default)
 
 
@@ -77,14 +82,15 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
         raise RuntimeError(f"the configurations hold different particle counts: {counts}")
     from .usd_export import UsdExporter
 
-    times = {k: [] for k in sims}  # ms per frame of each block
+    times = {k: [] for k in sims}  # wall ms per frame of each block
+    cpu = {k: [] for k in sims}  # this process's CPU ms per frame of each block (all its threads)
     with tempfile.TemporaryDirectory(prefix="pbf-warp-overhead-") as tmp:
         with UsdExporter(Path(tmp) / "overhead.usd", fps=sims["export"].scene.simulation.fps) as exporter:
             for r in range(ROUNDS + 1):  # round 0 warms up (compiles, captures the graphs, starts the writers)
                 for name, sim in sims.items():
                     block = WARMUP_FRAMES if r == 0 else frames
                     wp.synchronize_device(device)
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     for _ in range(block):
                         sim.step()
                         if name == "export":
@@ -94,7 +100,9 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
                     wp.synchronize_device(device)
                     if r > 0:
                         times[name].append((time.perf_counter() - t0) / block)
+                        cpu[name].append((time.process_time() - c0) / block)
     med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
+    med_cpu = {k: 1e3 * float(np.median(v)) for k, v in cpu.items()}
     substeps = {s.substep_history[-1] for s in sims.values()}
     return OverheadResult(
         device=f"{device.alias} ({device.name})",
@@ -103,6 +111,8 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
         substeps_per_frame=max(substeps),
         ms_per_frame=med,
         overhead_percent={k: 100.0 * (v / med["bare"] - 1.0) for k, v in med.items() if k != "bare"},
+        cpu_ms_per_frame=med_cpu,
+        cpu_overhead_percent={k: 100.0 * (v / med_cpu["bare"] - 1.0) for k, v in med_cpu.items() if k != "bare"},
         export_writers=exporter.writers,
     )
 
@@ -119,6 +129,10 @@ def run(sizes, device, frames: int = 10, as_json: bool = False) -> list[Overhead
                   f"materials {ms['materials']:.2f} ({r.overhead_percent['materials']:+.1f} %)  "
                   f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %, {r.export_writers} writer "
                   f"process(es))", flush=True)
+            c = r.cpu_ms_per_frame
+            print(f"{'':>19}CPU time of this process: bare {c['bare']:.2f} ms/frame  materials {c['materials']:.2f} "
+                  f"({r.cpu_overhead_percent['materials']:+.1f} %)  export {c['export']:.2f} "
+                  f"({r.cpu_overhead_percent['export']:+.1f} %)", flush=True)
     if as_json:
         print(json.dumps([asdict(r) for r in results], indent=2))
     return results
