@@ -67,8 +67,9 @@ class OverheadResult:
     ms_per_frame: dict  # configuration -> median wall ms per frame
     overhead_percent: dict  # configuration -> percent over bare (wall)
     cpu_ms_per_frame: dict  # configuration -> median CPU ms per frame of this process (a shared CPU's load
-    # lengthens wall time, not CPU time; the writer process's CPU time is not in it)
+    # lengthens wall time, not CPU time; the writer processes' CPU time is not in it)
     cpu_overhead_percent: dict
+    export_writers: int = 1  # the writer processes of the export configuration (UsdExporter's default)
 
 
 def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
@@ -112,6 +113,7 @@ def run_one(particle_count: int, device, frames: int = 10) -> OverheadResult:
         overhead_percent={k: 100.0 * (v / med["bare"] - 1.0) for k, v in med.items() if k != "bare"},
         cpu_ms_per_frame=med_cpu,
         cpu_overhead_percent={k: 100.0 * (v / med_cpu["bare"] - 1.0) for k, v in med_cpu.items() if k != "bare"},
+        export_writers=exporter.writers,
     )
 
 
@@ -125,7 +127,8 @@ def run(sizes, device, frames: int = 10, as_json: bool = False) -> list[Overhead
             print(f"{r.particles:>9d} particles  [{r.device}, {r.substeps_per_frame} substeps/frame, median of "
                   f"{ROUNDS} rounds of {r.frames} frames each]  bare {ms['bare']:.2f} ms/frame  "
                   f"materials {ms['materials']:.2f} ({r.overhead_percent['materials']:+.1f} %)  "
-                  f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %)", flush=True)
+                  f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %, {r.export_writers} writer "
+                  f"process(es))", flush=True)
             c = r.cpu_ms_per_frame
             print(f"{'':>19}CPU time of this process: bare {c['bare']:.2f} ms/frame  materials {c['materials']:.2f} "
                   f"({r.cpu_overhead_percent['materials']:+.1f} %)  export {c['export']:.2f} "
