@@ -465,6 +465,12 @@ class UsdExporter:
         """Write every frame handed over so far, stop the writer, and raise any error it met."""
         if not self.is_open:
             return
+        self._shut_queue()
+        if not self._error_reported:
+            self._raise_writer_error()
+
+    def _shut_queue(self):
+        """Close the writers (each writes what it was handed first) and take their last replies."""
         q, self._queue = self._queue, None
         try:
             q.close()
@@ -472,8 +478,6 @@ class UsdExporter:
             pass
         finally:
             self._take_replies(q)
-        if not self._error_reported:
-            self._raise_writer_error()
 
     def flatten(self, dst: str | Path | None = None) -> Path:
         """After close(): the stage as one self-contained .usdc (default: ``<stem>.flat.usdc`` beside it)."""
@@ -585,13 +589,7 @@ class UsdExporter:
         if self._error is not None and not self._error_reported and self.is_open:
             # let the other writers finish what they were handed (and the root catch up) before saying how far
             # the stage got: an error of one writer can overtake the sequencer's last 'advanced'
-            q, self._queue = self._queue, None
-            try:
-                q.close()
-            except usd_writer.WriterDied:
-                pass
-            finally:
-                self._take_replies(q)
+            self._shut_queue()
         if self._error is not None and not self._error_reported:
             self._error_reported = True
             raise ExportError(
