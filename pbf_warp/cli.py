@@ -60,6 +60,9 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--flatten", action="store_true",
                    help="also write the whole run as one self-contained .usdc (<out>.flat.usdc) at the end")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--writers", type=int, default=None, metavar="N",
+                   help="USD writer processes (default: min(4, cores - 1)); frames are written in parallel, the "
+                        "stage names them in order")
     r.add_argument("--distributed", action="store_true",
                    help="split the scene over the MPI ranks (start with mpirun / mpiexec / srun); "
                         "rank 0 writes the stage (pbf_warp.distributed)")
@@ -388,6 +391,8 @@ def _cmd_run(args) -> int:
     settings = _look(args) if args.preview is not None else None  # the look flags, checked before any output
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise BadInput(f"--checkpoint-every {args.checkpoint_every}: must be at least 1")
+    if args.writers is not None and args.writers < 1:
+        raise BadInput(f"--writers {args.writers}: must be at least 1")
     if args.distributed:
         return _cmd_run_distributed(args)
     with _StopOnSignals() as stop:
@@ -463,6 +468,7 @@ def _cmd_run(args) -> int:
 
         try:
             sim.run(frames=frames, output=out, progress=not args.quiet, resume=data is not None, stop=stop,
+                    writers=args.writers,
                     on_frame=on_frame)
         except DivergenceError as e:
             print(f"error: {e}", file=sys.stderr)
@@ -550,7 +556,7 @@ def _cmd_run_distributed(args) -> int:
               file=sys.stderr)
     with _StopOnSignals() as stop:
         try:
-            sim.run(frames=end, output=out, progress=root and not args.quiet, stop=stop)
+            sim.run(frames=end, output=out, progress=root and not args.quiet, stop=stop, writers=args.writers)
         except DivergenceError as e:  # raised on every rank (the flag is reduced over all)
             if root:
                 print(f"error: {e}", file=sys.stderr)

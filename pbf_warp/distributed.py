@@ -600,10 +600,10 @@ class DistributedSimulator(Simulator):
         return np.full(self.global_count, -1, np.int32)
 
     def run(self, frames: int | None = None, output: str | Path | None = None, *, progress: bool = True,
-            stop=None, on_frame=None):
+            stop=None, on_frame=None, writers: int | None = None):
         """Run `frames` frames on every rank (collective), rank 0 writing the stage at `output` as Simulator.run
         does. stop: checked on rank 0 after every frame (its answer is sent to all). on_frame: called on every rank
-        after each frame's gather."""
+        after each frame's gather. writers: rank 0's USD writer processes (default: UsdExporter's)."""
         import contextlib
 
         from .progress import progress_bar
@@ -614,7 +614,7 @@ class DistributedSimulator(Simulator):
         if output is not None and root:
             from .usd_export import UsdExporter
 
-            exporter = UsdExporter(output, fps=self.params.fps)
+            exporter = UsdExporter(output, fps=self.params.fps, writers=writers)
         self.export_timings = getattr(exporter, "timings", None)  # rank 0's writer, for the run's summary
         with exporter as usd:
             self.gather()

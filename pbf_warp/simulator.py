@@ -205,7 +205,7 @@ class Simulator:
         )
 
     def run(self, frames: int | None = None, output: str | Path | None = None, *, progress: bool = True,
-            resume: bool = False, stop=None, on_frame=None):
+            resume: bool = False, stop=None, on_frame=None, writers: int | None = None):
         """Run `frames` frames (default: the scene's), writing every frame to a USD stage if `output` is given.
 
         The stage (see ``UsdExporter``) holds the state the run starts from at time code ``sim.frame`` and every
@@ -216,7 +216,8 @@ class Simulator:
         replaced) instead of starting a new one. stop: a callable checked after every frame; when it returns
         true the run ends there. on_frame: called with the simulator after every frame has been handed to the
         writer (checkpoints). The preview renderer uses it too:
-        it is also called once with the starting state, before the first frame.
+        it is also called once with the starting state, before the first frame. writers: how many writer
+        processes write the stage (default: UsdExporter's, min(4, cores - 1)).
         """
         import contextlib
 
@@ -227,7 +228,7 @@ class Simulator:
         if output is not None:
             from .usd_export import UsdExporter
 
-            exporter = UsdExporter(output, fps=self.params.fps)
+            exporter = UsdExporter(output, fps=self.params.fps, writers=writers)
             if resume:
                 exporter.resume(self)
         with exporter as usd:

@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import pbf_warp as pbf
@@ -149,3 +150,20 @@ def test_bench_overhead_compares_like_with_like(capsys):
     (r,) = json.loads(capsys.readouterr().out)
     assert r["particles"] == bare.particle_count and r["substeps_per_frame"] == 4
     assert set(r["ms_per_frame"]) == {"bare", "materials", "export"} and min(r["ms_per_frame"].values()) > 0
+
+
+def test_run_with_several_writers_names_every_frame(tmp_path, capsys):
+    # --writers N: the frames are written by N processes, and the stage still names all of them, in order
+    from pxr import Usd, UsdGeom
+
+    out = tmp_path / "w.usd"
+    assert main(["run", "dam_break", "--frames", "6", "--set", "particles.radius=0.012", "--writers", "2",
+                 "--out", str(out), "--quiet"]) == 0
+    stage = Usd.Stage.Open(str(out))
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0.0, 6.0)
+    pts = UsdGeom.Points(stage.GetPrimAtPath("/World/Fluid")).GetPointsAttr()
+    frames = [np.asarray(pts.Get(t)) for t in range(7)]
+    assert all(f.shape == frames[0].shape for f in frames) and not np.array_equal(frames[0], frames[6])
+    assert main(["run", "dam_break", "--writers", "0", "--out", str(tmp_path / "x.usd")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--writers 0" in err[0] and not (tmp_path / "x.usd").exists()
