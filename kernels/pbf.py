@@ -74,10 +74,9 @@ class Particles:
 @wp.struct
 class Neighbors:
     """Neighbour lists of one substep. count[s] is the number of particles within h of the particle in slot s
-    (itself excluded); index[s, k], k < min(count[s], index.shape[1]), are their indices. A count above the
+    (itself excluded); index[s, k], k < min(count[s], index.shape[1]), are their slots. A count above the
     list's capacity is kept as it is, so overflow is counted, never hidden (SolverPBF.neighbor_overflow)."""
 
-    grid: wp.uint64
     count: wp.array(dtype=int)
     index: wp.array2d(dtype=int)
 

@@ -352,35 +352,18 @@ class DistributedSimulator(Simulator):
             self._build_solver()
         self._gid = np.zeros(capacity, np.int32)
 
-    def _slot_of(self):
-        """Where each particle's entry is in the solver's scratch arrays within a substep (SolverPBF sorts them
-        by grid cell: solver.slot_of)."""
-        return self.solver.slot_of
-
-    def _carried_index(self, n: int) -> np.ndarray:
-        """Where particles 0 .. n-1 are in the arrays read between substeps (the warm-start lambda sum lam_acc
-        and the density): SolverPBF's commit scatters those back to particle order, so the identity."""
-        return np.arange(n)
-
     # -- host views of the rank's arrays
     def _host(self, a: wp.array, n: int) -> np.ndarray:
         return a.numpy()[:n].copy()
 
-    def _put(self, a: wp.array, values: np.ndarray, index: np.ndarray | None = None):
-        """a[:len(values)] = values, or a[index] = values."""
+    def _put(self, a: wp.array, values: np.ndarray):
+        """a[:len(values)] = values. Between substeps every array read here (the State, the model's materials
+        and masses, the solver's lam_acc and density) is in particle order: SolverPBF's commit scatters its
+        slot-ordered scratch back."""
         if self.device.is_cpu:
-            view = a.numpy()  # the array's own memory
-            if index is None:
-                view[: len(values)] = values
-            else:
-                view[index] = values
-            return
-        if index is None:
-            a[: len(values)].assign(values)
+            a.numpy()[: len(values)] = values  # the array's own memory
         else:
-            full = a.numpy()
-            full[index] = values
-            a.assign(full)
+            a[: len(values)].assign(values)
 
     def _write_local(self, x, v, lam_acc, gid, ghosts: int = 0):
         """The rank's particles (owned first, then `ghosts` ghosts): positions [m], velocities [m/s], warm-start
@@ -395,7 +378,7 @@ class DistributedSimulator(Simulator):
         self._put(self.state.particle_v, v)
         self._put(self.model.particle_material, mat)
         self._put(self.model.particle_mass, self._mass_of_material[mat])
-        self._put(self.solver.lam_acc, lam_acc, index=self._carried_index(n))
+        self._put(self.solver.lam_acc, lam_acc)
         self._gid[:n] = gid
 
     # -- MPI
@@ -419,7 +402,7 @@ class DistributedSimulator(Simulator):
         n = self.owned
         x = self._host(self.state.particle_x, n)
         v = self._host(self.state.particle_v, n)
-        lam = self.solver.lam_acc.numpy()[self._carried_index(n)].astype(np.float32)
+        lam = self._host(self.solver.lam_acc, n).astype(np.float32)
         gid = self._gid[:n].copy()
         g = np.array(self.params.gravity, np.float32)
         eps_local = np.array([float(np.sqrt((((v + g * dt) * dt) ** 2).sum(1).max())) if n else 0.0])
@@ -468,7 +451,7 @@ class DistributedSimulator(Simulator):
             return
         t0, c0 = time.perf_counter(), time.thread_time()
         MPI, d = self.MPI, self.device
-        slot = self._slot_of()
+        slot = solver.slot_of  # particle -> slot of the solver's scratch within this substep
         ns, nr = int(self._send_counts.sum()), int(self._recv_counts.sum())
         if ns:
             wp.launch(dk.gather_vec3, ns, [solver.x_pred, self._send_index, slot], [self._send_x], device=d)
@@ -559,7 +542,7 @@ class DistributedSimulator(Simulator):
         there ``positions()`` and the others then return them in id order."""
         t0 = time.perf_counter()
         n = self.owned
-        rho = self.solver.density.numpy()[self._carried_index(n)].astype(np.float32)
+        rho = self._host(self.solver.density, n).astype(np.float32)
         mine = np.empty((n, 8), np.int32)
         mine[:, 0:3] = _float_bits(self._host(self.state.particle_x, n))
         mine[:, 3:6] = _float_bits(self._host(self.state.particle_v, n))

@@ -71,11 +71,9 @@ class SolverPBF:
         self.v_a = wp.zeros(n, dtype=wp.vec3, device=d)  # velocity buffers [m/s], slots
         self.v_b = wp.zeros(n, dtype=wp.vec3, device=d)  # (v_b also holds v at the start of the substep)
         # the particles' constants in slot order: the model's table with its per-particle arrays sorted
-        mp = model.particles
         ps = pbf.Particles()
-        for name in ("kind", "rest_density", "viscosity", "vorticity", "cohesion", "scorr_k", "scorr_n", "scorr_inv_wq",
-                     "scorr_rest", "multiphase"):
-            setattr(ps, name, getattr(mp, name))
+        for name in pbf.Particles.vars:  # every field of the model's, then the per-particle ones replaced
+            setattr(ps, name, getattr(model.particles, name))
         ps.mass = wp.zeros(n, dtype=float, device=d)
         ps.material = wp.zeros(n, dtype=int, device=d)
         ps.body = wp.zeros(n, dtype=int, device=d)
@@ -93,7 +91,6 @@ class SolverPBF:
         self.grid = wp.HashGrid(*hash_grid_dims(model.scene.domain, h), device=d)
         self.grid.reserve(n)
         nb = pbf.Neighbors()
-        nb.grid = self.grid.id
         nb.count = wp.zeros(n, dtype=int, device=d)
         if d.is_cuda:  # slot-major storage, so that neighbouring threads read neighbouring words
             nb.index = wp.zeros((max_neighbors, n), dtype=int, device=d).transpose()
