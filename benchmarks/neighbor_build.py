@@ -1,10 +1,10 @@
 """Variants of the per-substep neighbour search, timed in one process on the standard benchmark block.
 
-    python benchmarks/neighbor_build.py [--device cuda] [--size 1M]
+    python benchmarks/neighbor_build.py [--device cuda] [--size 1M] [--splits 2,1,1/2,2,2]
 
 A: what SolverPBF does: its cell grid (kernels/grid.py, cells of h) built on x* by a radix sort of cell keys, the
-   data gathered into cell order (sort_by_cell), and the lists built by reading the 27 cells' slot ranges of the
-   sorted x* (consecutive addresses).
+   data gathered into cell order (sort_by_cell), and the lists built by reading the slot ranges of the rows of
+   cells within h (consecutive addresses). A 2,1,1 etc.: the same with cells of h/2 along x (h / split an axis).
 B: the search before it: a wp.HashGrid (cells of h) built on x* in particle order, the same gather, and the lists
    built by wp.hash_grid_query, each candidate's x* read in particle order and mapped to its slot through slot_of.
 C: as B with cells of h/2 (more cells visited, fewer candidate points).
@@ -21,7 +21,7 @@ import warp as wp
 import pbf_warp as pbf
 from pbf_warp.bench import parse_sizes, standard_scene
 from pbf_warp.kernels import pbf as K
-from pbf_warp.solver import hash_grid_dims
+from pbf_warp.solver import CellGrid, hash_grid_dims
 
 
 @wp.kernel
@@ -53,6 +53,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--size", default="64k")
+    ap.add_argument("--splits", default="2,1,1/2,2,2", help="finer cell grids for variant A, h / split an axis")
     args = ap.parse_args()
     dev = wp.get_device(args.device)
     sim = pbf.Simulator(standard_scene(parse_sizes(args.size)[0]), device=dev)
@@ -75,8 +76,11 @@ def main():
                  [s.slot_of, s.x_pred, s.x_start, s.v_b, s.lam, s.particles.mass, s.particles.material,
                   s.particles.body])
 
-    def variant_a():
+    def variant_a(cells=None):
+        kept = s.cells
+        s.cells = cells or kept
         s._find_neighbors(sim.state)
+        s.cells = kept
 
     def hash_grid(name):
         g, cell = grids[name]
@@ -87,6 +91,10 @@ def main():
 
     variants = {"A cell grid, slot ranges": variant_a, "B wp.HashGrid h, query": lambda: hash_grid("h"),
                 "C wp.HashGrid h/2, query": lambda: hash_grid("h/2")}
+    for text in filter(None, args.splits.split("/")):
+        split = tuple(int(k) for k in text.split(","))
+        finer = CellGrid(sim.scene.domain, h, n, dev, s.launch, split=split)
+        variants[f"A cell grid h/({text})"] = lambda finer=finer: variant_a(finer)
     lists = {}
     for name, f in variants.items():  # each particle's neighbours, as particle indices
         f()

@@ -20,13 +20,14 @@ import warp as wp
 
 @wp.struct
 class CellGrid:
-    """Cells of size cell [m] (inv_cell = 1 / cell) from lower [m]; dims cells an axis, wrap = 1 on axes that wrap around.
+    """Cells of size cell [m] an axis (inv_cell = 1 / cell) from lower [m]; dims cells an axis, wrap = 1 on axes that
+    wrap around.
     count: the particles (slots) in the grid; key[s]: the cell of slot s, ascending; point_id[s]: its particle;
     start[c], end[c]: the first slot of cell c and one past its last (valid where key[start[c]] == c)."""
 
     lower: wp.vec3
-    cell: float
-    inv_cell: float
+    cell: wp.vec3
+    inv_cell: wp.vec3
     dims: wp.vec3i
     wrap: wp.vec3i
     count: int
@@ -48,25 +49,31 @@ def cell_axis(g: CellGrid, c: int, axis: int):
 
 
 @wp.func
-def cell_coord(g: CellGrid, x: wp.vec3, axis: int):
-    """The cell coordinate of x along axis, where the cell lies in space: on an axis that does not wrap, clamped
-    into the grid; on one that wraps, not yet wrapped (cell_axis wraps it)."""
-    c = int(wp.floor((x[axis] - g.lower[axis]) * g.inv_cell))
+def cell_coord_of(g: CellGrid, u: float, axis: int):
+    """The cell coordinate along axis of a point whose coordinate there is u [m], where the cell lies in space: on
+    an axis that does not wrap, clamped into the grid; on one that wraps, not yet wrapped (cell_axis wraps it)."""
+    c = int(wp.floor((u - g.lower[axis]) * g.inv_cell[axis]))
     if g.wrap[axis] != 0:
         return c
     return wp.clamp(c, 0, g.dims[axis] - 1)
 
 
 @wp.func
+def cell_coord(g: CellGrid, x: wp.vec3, axis: int):
+    """cell_coord_of x's coordinate along axis."""
+    return cell_coord_of(g, x[axis], axis)
+
+
+@wp.func
 def cell_gap(g: CellGrid, x: wp.vec3, c: int, axis: int):
     """Distance [m] along axis from x to the slab of cells with coordinate c (zero inside it). On an axis that does
     not wrap, the first and the last slab reach out to infinity: they hold the points clamped into them."""
-    lo = g.lower[axis] + float(c) * g.cell
+    lo = g.lower[axis] + float(c) * g.cell[axis]
     gap = float(0.0)
     if g.wrap[axis] != 0 or c > 0:
         gap = wp.max(gap, lo - x[axis])
     if g.wrap[axis] != 0 or c < g.dims[axis] - 1:
-        gap = wp.max(gap, x[axis] - (lo + g.cell))
+        gap = wp.max(gap, x[axis] - (lo + g.cell[axis]))
     return gap
 
 

@@ -35,7 +35,7 @@ from types import SimpleNamespace
 import warp as wp
 
 from .boundary import Boundary, boundary_density, boundary_moment, boundary_velocity, project_collisions
-from .grid import CellGrid, cell_axis, cell_coord, cell_gap, cell_index, cell_slots
+from .grid import CellGrid, cell_axis, cell_coord_of, cell_gap, cell_index, cell_slots
 from .sph import cohesion_spline, poly6, spiky_grad
 
 # Compilation. On CUDA the module is built with fast math (approximate division and square root, denormals flushed
@@ -172,6 +172,26 @@ def sort_by_cell(
     body_s[s] = body[i]
 
 
+@wp.func
+def append_candidates(x_pred: wp.array(dtype=wp.vec3), xi: wp.vec3, s: int, first: int, last: int, h2: float,
+                      branchless: int, n: int, index: wp.array2d(dtype=int)):
+    """build_neighbors' inner loop: the slots first .. last - 1 within h of xi (slot s itself excluded) appended to
+    row s of index, n of them so far; returns the new count (which goes on past the list's capacity)."""
+    capacity = index.shape[1]
+    for t in range(first, last):
+        d = xi - x_pred[t]
+        inside = wp.dot(d, d) < h2 and t != s
+        if branchless != 0:  # the CPU: write every candidate, count the ones inside
+            if n < capacity:
+                index[s, n] = t
+            n += wp.where(inside, 1, 0)
+        elif inside:
+            if n < capacity:
+                index[s, n] = t
+            n += 1
+    return n
+
+
 @wp.kernel
 def build_neighbors(
     g: CellGrid,
@@ -190,43 +210,52 @@ def build_neighbors(
     branches (about one candidate in five is a neighbour); on a GPU the extra writes cost more than the branch."""
     s = wp.tid() + offset
     xi = x_pred[s]
-    capacity = index.shape[1]
     n = int(0)
-    cx = cell_coord(g, xi, 0)
-    cy = cell_coord(g, xi, 1)
-    cz = cell_coord(g, xi, 2)
-    for dz in range(-1, 2):
-        z = cell_axis(g, cz + dz, 2)
-        if z < 0:
-            continue
-        gz = cell_gap(g, xi, cz + dz, 2)
-        for dy in range(-1, 2):
-            y = cell_axis(g, cy + dy, 1)
-            if y < 0:
-                continue
-            gy = cell_gap(g, xi, cy + dy, 1)
+    # the cells that reach within h of x*_s: coordinates x0 .. x1 along each axis (on a wrapping axis not yet wrapped)
+    x0 = cell_coord_of(g, xi[0] - c.h, 0)
+    x1 = cell_coord_of(g, xi[0] + c.h, 0)
+    for cz in range(cell_coord_of(g, xi[2] - c.h, 2), cell_coord_of(g, xi[2] + c.h, 2) + 1):
+        z = cell_axis(g, cz, 2)
+        gz = cell_gap(g, xi, cz, 2)
+        for cy in range(cell_coord_of(g, xi[1] - c.h, 1), cell_coord_of(g, xi[1] + c.h, 1) + 1):
+            y = cell_axis(g, cy, 1)
+            gy = cell_gap(g, xi, cy, 1)
             gzy = gz * gz + gy * gy
-            if gzy >= c.h2:
+            if gzy >= c.h2:  # the whole row of cells is farther than h
                 continue
-            for dx in range(-1, 2):
-                x = cell_axis(g, cx + dx, 0)
-                if x < 0:
-                    continue
-                gx = cell_gap(g, xi, cx + dx, 0)
-                if gzy + gx * gx >= c.h2:  # the whole cell is farther than h
-                    continue
-                first, last = cell_slots(g, cell_index(g, x, y, z))
-                for t in range(first, last):
-                    d = xi - x_pred[t]
-                    inside = wp.dot(d, d) < c.h2 and t != s
-                    if branchless != 0:  # the CPU: write every candidate, count the ones inside
-                        if n < capacity:
-                            index[s, n] = t
-                        n += wp.where(inside, 1, 0)
-                    elif inside:
-                        if n < capacity:
-                            index[s, n] = t
-                        n += 1
+            row = cell_index(g, 0, y, z)
+            if g.wrap[0] != 0:  # the x axis wraps: the row's cells need not be consecutive, so one at a time
+                for cx in range(x0, x1 + 1):
+                    gx = cell_gap(g, xi, cx, 0)
+                    if gzy + gx * gx < c.h2:  # else the whole cell is farther than h
+                        first, last = cell_slots(g, row + cell_axis(g, cx, 0))
+                        n = append_candidates(x_pred, xi, s, first, last, c.h2, branchless, n, index)
+            else:
+                # the row's cells within h are consecutive cell indices xa .. xb, so their slots are one range (keys
+                # are sorted): from the first occupied cell's first slot to the last occupied one's end
+                xa = x0
+                xb = x1
+                ga = cell_gap(g, xi, xa, 0)
+                while xa < xb and gzy + ga * ga >= c.h2:
+                    xa += 1
+                    ga = cell_gap(g, xi, xa, 0)
+                gb = cell_gap(g, xi, xb, 0)
+                while xb > xa and gzy + gb * gb >= c.h2:
+                    xb -= 1
+                    gb = cell_gap(g, xi, xb, 0)
+                first = int(0)
+                last = int(0)
+                for cx in range(xa, xb + 1):
+                    f, e = cell_slots(g, row + cx)
+                    if e > f:
+                        first = f
+                        break
+                for cx in range(xb, xa - 1, -1):
+                    f, e = cell_slots(g, row + cx)
+                    if e > f:
+                        last = e
+                        break
+                n = append_candidates(x_pred, xi, s, first, last, c.h2, branchless, n, index)
     count[s] = n
 
 

@@ -15,30 +15,38 @@ from .scene import SimulationParams
 from .sph import KernelCoefficients, poly6
 
 HASH_GRID_MAX_DIM = 128
+# cells of h / CELL_SPLIT[axis] [m]: the search visits every cell within h, so finer cells mean fewer candidates
+# but more cells to look up (benchmarks/neighbor_build.py --splits measures both)
+CELL_SPLIT = (1, 1, 1)
 MAX_NEIGHBORS = 64  # list capacity; the rest lattice has 26 neighbours within h
 
 
-def hash_grid_dims(domain, h: float) -> list[int]:
-    """Cells of the hash grid along each axis: the domain [m] in cells of h [m], at most HASH_GRID_MAX_DIM."""
+def hash_grid_dims(domain, h) -> list[int]:
+    """Cells of the hash grid along each axis: the domain [m] in cells of h [m] (one size, or one an axis), at most
+    HASH_GRID_MAX_DIM."""
     extent = [u - l for u, l in zip(domain.upper, domain.lower)]
-    return [max(1, min(HASH_GRID_MAX_DIM, int(math.ceil(e / h)) + 1)) for e in extent]
+    cell = list(h) if hasattr(h, "__len__") else [h] * 3
+    return [max(1, min(HASH_GRID_MAX_DIM, int(math.ceil(e / w)) + 1)) for e, w in zip(extent, cell)]
 
 
 class CellGrid:
     """The neighbour search's cell grid (kernels/grid.py): cells of h [m] over the domain, at most
     HASH_GRID_MAX_DIM an axis (longer axes wrap around), for up to ``capacity`` particles; everything allocated
     here, once. ``build(x, n)`` sorts the first n particles by cell: afterwards ``point_id[s]`` is the particle in
-    slot s, and ``grid`` (the kernels' CellGrid struct) finds each cell's slots."""
+    slot s, and ``grid`` (the kernels' CellGrid struct) finds each cell's slots. split: cells of h / split[axis]
+    (default CELL_SPLIT)."""
 
-    def __init__(self, domain, h: float, capacity: int, device, launch: Launcher):
-        dims = hash_grid_dims(domain, h)
+    def __init__(self, domain, h: float, capacity: int, device, launch: Launcher, split=None):
+        split = split or CELL_SPLIT
+        cell = [h / k for k in split]
+        dims = hash_grid_dims(domain, cell)
         extent = [u - l for u, l in zip(domain.upper, domain.lower)]
         g = cell_grid.CellGrid()
         g.lower = wp.vec3(*domain.lower)
-        g.cell = h
-        g.inv_cell = 1.0 / h
+        g.cell = wp.vec3(*cell)
+        g.inv_cell = wp.vec3(*[1.0 / w for w in cell])
         g.dims = wp.vec3i(*dims)
-        g.wrap = wp.vec3i(*[1 if e >= d * h else 0 for e, d in zip(extent, dims)])
+        g.wrap = wp.vec3i(*[1 if e >= d * w else 0 for e, d, w in zip(extent, dims, cell)])
         g.count = capacity
         cells = math.prod(dims)
         self.key = wp.zeros(2 * capacity, dtype=int, device=device)  # the radix sort needs twice the count

@@ -94,9 +94,11 @@ def _cell_grid_cases():
 
 @pytest.mark.parametrize("device", ["cpu"] + (["cuda:0"] if CUDA else []))
 @pytest.mark.parametrize("case", ["random", "cell_borders", "lattice", "outside", "wrapping", "thin"])
-def test_solver_cell_grid_lists_equal_brute_force(device, case):
+@pytest.mark.parametrize("split", [(1, 1, 1), (2, 1, 1), (2, 3, 2)])
+def test_solver_cell_grid_lists_equal_brute_force(device, case, split):
     """The solver's own search (solver.CellGrid, kernels/pbf.py build_neighbors, both of its loops) finds exactly
-    the pairs closer than h, whatever the domain: wrapping axes, thin domains, points outside it."""
+    the pairs closer than h, whatever the domain: wrapping axes, thin domains, points outside it, cells of h and
+    finer ones."""
     from pbf_warp.kernels import pbf as K
     from pbf_warp.launch import Launcher
     from pbf_warp.solver import CellGrid, hash_grid_dims
@@ -111,7 +113,7 @@ def test_solver_cell_grid_lists_equal_brute_force(device, case):
     inside = (d < h) & ~np.eye(n, dtype=bool)
     tie = np.abs(d - h) < 1e-5 * h
     dev = wp.get_device(device)
-    cells = CellGrid(domain, h, n, dev, Launcher(dev, 2))
+    cells = CellGrid(domain, h, n, dev, Launcher(dev, 2), split=split)
     xs = wp.array(x, dtype=wp.vec3, device=dev)
     c = K.SolverConstants()
     c.h, c.h2 = h, h * h
