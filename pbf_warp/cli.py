@@ -74,6 +74,10 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--distributed", action="store_true",
                    help="split the scene over the MPI ranks (start with mpirun / mpiexec / srun); "
                         "rank 0 writes the stage (pbf_warp.distributed)")
+    r.add_argument("--mpi-cuda", choices=("auto", "staged", "direct"), default=None,
+                   help="with --distributed: exchanges through host buffers (staged), or device arrays straight to a "
+                        "CUDA-aware MPI (direct); auto: direct where the MPI says it supports CUDA (default: "
+                        "$PBF_WARP_MPI_CUDA, else auto)")
     r.add_argument("--preview", nargs="?", const="", default=None, metavar="DIR",
                    help="also render every frame as it is simulated, into DIR (default: next to --out, <stem>_preview)")
     _add_look_arguments(r)
@@ -453,6 +457,8 @@ def _cmd_run(args) -> int:
         raise BadInput(f"--writers {args.writers}: must be at least 1")
     if args.distributed:
         return _cmd_run_distributed(args)
+    if args.mpi_cuda is not None:
+        raise BadInput("--mpi-cuda: only with --distributed")
     with _StopOnSignals() as stop:
         device = resolve_device(args.device)
         data = None
@@ -603,7 +609,7 @@ def _cmd_run_distributed(args) -> int:
                 raise BadInput(problem)
             end = scene.simulation.frames if args.frames is None else args.frames
             every = args.checkpoint_every
-        sim = DistributedSimulator(scene, args.device)
+        sim = DistributedSimulator(scene, args.device, mpi_cuda=args.mpi_cuda)
         if data is not None:
             checkpoint.restore(sim, data)  # collective: every rank takes its particles
         elif root:
@@ -614,8 +620,8 @@ def _cmd_run_distributed(args) -> int:
         raise BadInput(str(e)) from None
     if root and not args.quiet:
         what = f"from frame {sim.frame} to {end}" if data is not None else f"{end} frames"
-        print(f"{scene.name}: {sim.particle_count} particles on {sim.size} ranks ({args.device}), {what} -> {out}",
-              file=sys.stderr)
+        print(f"{scene.name}: {sim.particle_count} particles on {sim.size} ranks ({args.device}, MPI buffers "
+              f"{sim.transfer.name}), {what} -> {out}", file=sys.stderr)
     start = sim.frame
 
     def save(s):  # rank 0, from the particles gathered there

@@ -34,9 +34,12 @@ at the fewest delta p passes that keep every pass exact for the owned particles.
 measurement (README, "Running on several processes"). The result is the single-rank one up to the summation
 order of the neighbour sums (float rounding), which tests/test_distributed.py checks.
 
-**Devices and buffers.** Each rank runs on ``cuda:<local rank>`` (ranks on one node share its GPUs in turn)
-or on the CPU, with the CPU's cores shared out between the node's ranks. The exchanges are host-staged: packed
-on the device (pbf_warp.kernels.distributed), copied to the host, sent with MPI.
+**Devices and buffers.** Each rank runs on ``cuda:<local rank % GPUs>`` (ranks on one node share its GPUs in
+turn, several on one GPU if there are more ranks than GPUs) or on the CPU, with the CPU's cores shared out between
+the node's ranks. The exchanges between passes are packed on the device (pbf_warp.kernels.distributed) and go
+to MPI through host buffers, or straight from the device arrays with a CUDA-aware MPI (pbf_warp.mpi_transfer:
+PBF_WARP_MPI_CUDA=auto|staged|direct); the start-of-substep exchange and the gathers select their particles on
+the host. Every host copy of a device array goes through ``_host`` and ``_put``.
 
 **Output.** Rank 0 gathers the particles, ordered by particle id, once per frame and writes the same stage as a
 single-rank run (pbf_warp.usd_export.UsdExporter): one /World/Fluid prim with every particle, in id order.
@@ -67,6 +70,7 @@ from .distributed_bodies import BodyExchange
 from .kernels import distributed as dk
 from .kernels import guards
 from .model import Model
+from .mpi_transfer import DistributedError, Transfer, choose_direct, mpi_cuda_setting
 from .scene import Scene, load_scene
 from .simulator import Simulator, resolve_device
 from .solver import SolverPBF
@@ -77,10 +81,6 @@ HALO_LAYERS = 4
 REBALANCE_TOLERANCE = 0.10  # rebalance when the most loaded rank owns more than 1.1 x the mean
 HISTOGRAM_BINS = 8192  # bins of the particle-count histogram that places the cuts
 _RECORD = 8  # a particle on the wire: x (3), v (3), lambda sum (1) as float32 bits, and its id: 8 int32 words
-
-
-class DistributedError(RuntimeError):
-    """A distributed run cannot start here (no MPI, or a scene it does not support)."""
 
 
 def import_mpi():
@@ -162,10 +162,11 @@ class DistributedSimulator(Simulator):
     """A scene simulated with PBF by every rank of ``comm`` (default MPI.COMM_WORLD), each on its own device.
 
     Every rank constructs one and calls the same methods in the same order (``step``, ``gather``, ``run`` are
-    collective). device: "cpu" (default), or "cuda" for cuda:<local rank>. halo_layers: the halo depth in h
-    (default HALO_LAYERS; at least 3; from 2 iterations + 3 on, the ghosts are not refreshed inside a substep,
-    see :func:`exchange_schedule`). rebalance_tolerance:
-    the load imbalance [-] beyond which the cuts are moved. capacity_factor: particle slots allocated per
+    collective). device: "cpu" (default), or "cuda" for cuda:<local rank % GPUs>. mpi_cuda: "auto", "staged" or
+    "direct", how the exchanges reach MPI (pbf_warp.mpi_transfer; default: PBF_WARP_MPI_CUDA, else auto).
+    halo_layers: the halo depth in h (default HALO_LAYERS; at least 3; from 2 iterations + 3 on, the ghosts are
+    not refreshed inside a substep, see :func:`exchange_schedule`). rebalance_tolerance: the load imbalance [-]
+    beyond which the cuts are moved. capacity_factor: particle slots allocated per
     particle the rank holds (grown by the same factor when exceeded).
 
     The Simulator's properties and CFL substeps hold for the whole scene (the largest speed is taken over all
@@ -174,8 +175,10 @@ class DistributedSimulator(Simulator):
     """
 
     def __init__(self, scene: Scene | str | Path, device="cpu", *, comm=None, halo_layers: int = HALO_LAYERS,
-                 rebalance_tolerance: float = REBALANCE_TOLERANCE, capacity_factor: float = 1.5):
+                 rebalance_tolerance: float = REBALANCE_TOLERANCE, capacity_factor: float = 1.5,
+                 mpi_cuda: str | None = None):
         MPI = import_mpi()
+        setting = mpi_cuda_setting(mpi_cuda)
         self.MPI = MPI
         self.comm = comm if comm is not None else MPI.COMM_WORLD
         self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
@@ -190,6 +193,7 @@ class DistributedSimulator(Simulator):
             resolve_device("cuda")  # DeviceError without CUDA
             name = f"cuda:{self.local_rank % wp.get_cuda_device_count()}"
         self.device = resolve_device(name)
+        self.transfer = Transfer(self.device, choose_direct(setting, self.device))
         self.params = p = scene.simulation
         self.halo_layers = int(halo_layers)
         self.schedule = exchange_schedule(p.iterations, p.warm_start > 0.0, p.chebyshev_rho > 0.0, self.halo_layers,
@@ -278,14 +282,14 @@ class DistributedSimulator(Simulator):
         self.solver = SolverPBF(m, self.params, workers=self.workers)
         self.solver.hooks = self
         self._recv_x = wp.zeros(self.capacity, dtype=wp.vec3, device=self.device)
-        self._host_recv = wp.zeros(self.capacity, dtype=wp.vec3, device="cpu", pinned=self.device.is_cuda)
+        self._host_recv = self.transfer.host_buffer(self.capacity)
         self._send_buffers(self.capacity)
 
     def _send_buffers(self, count: int):
         """Room for `count` ghosts lent to other ranks (a particle near several thin slabs is lent to each)."""
         self._send_index = wp.zeros(count, dtype=int, device=self.device)
         self._send_x = wp.zeros(count, dtype=wp.vec3, device=self.device)
-        self._host_send = wp.zeros(count, dtype=wp.vec3, device="cpu", pinned=self.device.is_cuda)
+        self._host_send = self.transfer.host_buffer(count)
 
     def _grow(self, count: int):
         """More particle slots than `count` (a new Model and solver; the caller writes every particle again)."""
@@ -302,18 +306,15 @@ class DistributedSimulator(Simulator):
 
     # -- host views of the rank's arrays
     def _host(self, a: wp.array, n: int) -> np.ndarray:
-        return a.numpy()[:n].copy()
+        """A numpy copy of a[:n] (only those n copied from a CUDA device)."""
+        return a[:n].numpy().copy()
 
     def _put(self, a: wp.array, values: np.ndarray):
-        """a[:len(values)] = values. Between substeps every array read here (the State, the model's materials
-        and masses, the solver's lam_acc and density) is in particle order: SolverPBF's commit scatters its
-        slot-ordered scratch back."""
-        if len(values) == 0:
-            return
-        if self.device.is_cpu:
-            a.numpy()[: len(values)] = values  # the array's own memory
-        else:
-            a[: len(values)].assign(values)
+        """a[:len(values)] = values (converted to a's type), through Warp's copy on every device. Between substeps
+        every array read here (the State, the model's materials and masses, the solver's lam_acc and density) is
+        in particle order: SolverPBF's commit scatters its slot-ordered scratch back."""
+        if len(values):
+            a[: len(values)].assign(np.ascontiguousarray(values))
 
     def _write_local(self, x, v, lam_acc, gid, ghosts: int = 0):
         """The rank's particles (owned first, then `ghosts` ghosts): positions [m], velocities [m/s], warm-start
@@ -403,23 +404,16 @@ class DistributedSimulator(Simulator):
         if not self.schedule[k]:
             return
         t0, c0 = time.perf_counter(), time.thread_time()
-        MPI, d = self.MPI, self.device
+        MPI, d, t = self.MPI, self.device, self.transfer
         slot = solver.slot_of  # particle -> slot of the solver's scratch within this substep
         ns, nr = int(self._send_counts.sum()), int(self._recv_counts.sum())
         if ns:
             wp.launch(dk.gather_vec3, ns, [solver.x_pred, self._send_index, slot], [self._send_x], device=d)
-        if d.is_cuda:
-            wp.copy(self._host_send, self._send_x, count=ns)
-            wp.synchronize_device(d)
-            send, recv = self._host_send.numpy(), self._host_recv.numpy()
-        else:
-            send, recv = self._send_x.numpy(), self._recv_x.numpy()
         sd = np.concatenate([[0], np.cumsum(self._send_counts)[:-1]]).astype(np.int32)
         rd = np.concatenate([[0], np.cumsum(self._recv_counts)[:-1]]).astype(np.int32)
-        self.comm.Alltoallv([send, (self._send_counts * 3, sd * 3), MPI.FLOAT],
-                            [recv, (self._recv_counts * 3, rd * 3), MPI.FLOAT])
-        if d.is_cuda:
-            wp.copy(self._recv_x, self._host_recv, count=nr)
+        self.comm.Alltoallv([t.outgoing(self._send_x, self._host_send, ns), (self._send_counts * 3, sd * 3), MPI.FLOAT],
+                            [t.incoming(self._recv_x, self._host_recv), (self._recv_counts * 3, rd * 3), MPI.FLOAT])
+        t.arrived(self._recv_x, self._host_recv, nr)
         if nr:
             wp.launch(dk.scatter_vec3, nr, [self._recv_x, self.owned, slot], [solver.x_pred], device=d)
         self.timings["halo"] += time.perf_counter() - t0
@@ -500,7 +494,7 @@ class DistributedSimulator(Simulator):
             raise RuntimeError(f"distributed run: {counts.sum()} particles owned, the scene has {self.global_count}")
         if counts.max() <= (1.0 + self.rebalance_tolerance) * counts.mean():
             return  # (every rank computes the same counts, so all take the same branch)
-        x = self.state.particle_x.numpy()[: self.owned]
+        x = self._host(self.state.particle_x, self.owned)
         hist = np.zeros(HISTOGRAM_BINS, np.int64)
         self.comm.Allreduce(self._histogram(x[:, self.axis]), hist, op=self.MPI.SUM)
         bounds, predicted = balanced_bounds(hist, *self.axis_range, self.size)

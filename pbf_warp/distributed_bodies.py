@@ -48,14 +48,13 @@ class BodyExchange:
         self.body_of = np.asarray(body_of, np.int32)  # body of each body particle, shape [body particles]
         self.count = n = len(self.body_of)
         d = sim.device
-        pinned = d.is_cuda
         self.arrival = wp.zeros(n, dtype=int, device=d)  # body particle j -> its entry in the copy's arrays
         self.x_start = wp.zeros(n, dtype=wp.vec3, device=d)  # x at the start of the substep [m], arrival order
         self.x_pred = wp.zeros(n, dtype=wp.vec3, device=d)  # x* after the latest delta p pass [m], arrival order
         self.send_index = wp.zeros(n, dtype=int, device=d)  # local index of each owned body particle
         self.send_x = wp.zeros(n, dtype=wp.vec3, device=d)  # their x* [m], packed
-        self.host_send = wp.zeros(n, dtype=wp.vec3, device="cpu", pinned=pinned)
-        self.host_recv = wp.zeros(n, dtype=wp.vec3, device="cpu", pinned=pinned)
+        self.host_send = sim.transfer.host_buffer(n)  # staging buffers (pbf_warp.mpi_transfer), None if direct
+        self.host_recv = sim.transfer.host_buffer(n)
         self.local_index = wp.zeros(n, dtype=int, device=d)  # local index of each body particle held, owned or ghost
         self.local_member = wp.zeros(n, dtype=int, device=d)  # and its body particle index j
         self.held = 0  # body particles held (owned and ghosts)
@@ -98,20 +97,14 @@ class BodyExchange:
     def match(self, solver):
         """Shape matching after a delta p pass (SolverPBF.hooks.match_bodies): the owned body particles' x* to
         every rank, every body matched on the copy (solver.body_x, body_r), goal positions for the particles held."""
-        sim, MPI, d = self.sim, self.sim.MPI, self.sim.device
+        sim, MPI, d, t = self.sim, self.sim.MPI, self.sim.device, self.sim.transfer
         m = solver.model
         if self.owned:
             wp.launch(dk.gather_vec3, self.owned, [solver.x_pred, self.send_index, solver.slot_of], [self.send_x],
                       device=d)
-        if d.is_cuda:
-            wp.copy(self.host_send, self.send_x, count=self.owned)
-            wp.synchronize_device(d)
-            send, recv = self.host_send.numpy(), self.host_recv.numpy()
-        else:
-            send, recv = self.send_x.numpy(), self.x_pred.numpy()
-        sim.comm.Allgatherv([send[: self.owned], MPI.FLOAT], [recv, (self.counts * 3, self._displs() * 3), MPI.FLOAT])
-        if d.is_cuda:
-            wp.copy(self.x_pred, self.host_recv)
+        sim.comm.Allgatherv([t.outgoing(self.send_x, self.host_send, self.owned), MPI.FLOAT],
+                            [t.incoming(self.x_pred, self.host_recv), (self.counts * 3, self._displs() * 3), MPI.FLOAT])
+        t.arrived(self.x_pred, self.host_recv, self.count)
         solver.launch(rigid.match_bodies, m.body_count,
                       [m.bodies, self.arrival, self.x_pred, self.x_start, m.boundary, m.particle_radius],
                       [solver.body_x, solver.body_r])

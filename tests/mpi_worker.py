@@ -1,11 +1,14 @@
 """Run under mpiexec by tests/test_distributed.py: distributed runs whose results rank 0 saves for the test.
 
-    mpiexec -n P python tests/mpi_worker.py OUT_DIR
+    mpiexec -n P python tests/mpi_worker.py OUT.npz DEVICE [PART ...]
 
-writes OUT_DIR/dist_<P>.npz: the wide tank after EXACT_FRAMES frames (default schedule, and with no refresh of
-the ghosts inside a substep), oil and water after EXACT_FRAMES frames, the dam break's statistics and
-particle-id checks frame by frame, the floating balls after BODY_FRAMES frames (and with goal positions
-given to the owned body particles only, not to the ghosts), and the narrow column after BODY_FRAMES frames.
+runs on DEVICE ("cpu", or "cuda": rank k on cuda:k % GPUs) and writes OUT.npz with the PARTs (default all):
+"bodies", the floating balls after BODY_FRAMES frames (and with goal positions given to the owned body particles
+only, not to the ghosts); "idle", the narrow column after BODY_FRAMES frames; "exact", the wide tank after
+EXACT_FRAMES frames (default schedule, and with no refresh of the ghosts inside a substep); "oil", oil and water
+after EXACT_FRAMES frames; "dam", the dam break's statistics and particle-id checks frame by frame. Always: each
+rank's device, how its exchanges reached MPI (pbf_warp.mpi_transfer: PBF_WARP_MPI_CUDA) and what the MPI library
+said about CUDA support.
 """
 
 import sys
@@ -16,13 +19,16 @@ import numpy as np
 from helpers import (BODY_FRAMES, DAM_BREAK_FRAMES, EXACT_FRAMES, dam_break_small, dam_break_stats, floating_balls,
                      narrow_column, oil_water_small, wide_tank)
 from pbf_warp.distributed import DistributedSimulator
+from pbf_warp.mpi_transfer import mpi_cuda_support
+
+DEVICE = "cpu"
 
 
 def bodies(res: dict):
     """The floating balls: which ranks own each body's particles at the start, then after BODY_FRAMES frames the
     particles, the body transforms and the owned counts of every frame."""
     for name, ghost_goals in (("body", True), ("body_noghost", False)):
-        sim = DistributedSimulator(floating_balls(), "cpu", capacity_factor=1.0)  # no spare slots: the arrays grow
+        sim = DistributedSimulator(floating_balls(), DEVICE, capacity_factor=1.0)  # no spare slots: the arrays grow
         if not ghost_goals:  # the control: the ghosts of a body keep the x* the solver gave them
             hold = sim.bodies.hold
 
@@ -52,7 +58,7 @@ def bodies(res: dict):
 
 def idle_rank(res: dict):
     """The narrow column over BODY_FRAMES frames (a rank without particles joins every exchange)."""
-    sim = DistributedSimulator(narrow_column(), "cpu")
+    sim = DistributedSimulator(narrow_column(), DEVICE)
     res["idle_owned"] = np.array(sim.comm.gather(sim.owned, root=0) or [])
     for _ in range(BODY_FRAMES):
         sim.step()
@@ -62,12 +68,10 @@ def idle_rank(res: dict):
     sim.close()
 
 
-def main(out: Path):
-    res = {}
-    bodies(res)
-    idle_rank(res)
+def exact(res: dict):
+    """The wide tank over EXACT_FRAMES frames, with and without the refreshes of the ghosts' x*."""
     for name, refresh in (("exact", True), ("norefresh", False)):
-        sim = DistributedSimulator(wide_tank(), "cpu", capacity_factor=1.0)  # no spare slots: the arrays grow
+        sim = DistributedSimulator(wide_tank(), DEVICE, capacity_factor=1.0)  # no spare slots: the arrays grow
         if not refresh:
             sim.schedule = [False] * len(sim.schedule)
         for _ in range(EXACT_FRAMES):
@@ -78,15 +82,23 @@ def main(out: Path):
         res[f"{name}_ghosts"] = np.array(sim.comm.gather(sim.ghosts, root=0) or [])
         res[f"{name}_grown"] = sim.comm.allreduce(sim.grown)
         sim.close()
-    sim = DistributedSimulator(oil_water_small(), "cpu")
+
+
+def oil(res: dict):
+    """Oil and water over EXACT_FRAMES frames."""
+    sim = DistributedSimulator(oil_water_small(), DEVICE)
     for _ in range(EXACT_FRAMES):
         sim.step()
     g = sim.gather()
     if sim.rank == 0:
         res["oil_x"], res["oil_id"] = g["x"], g["id"]
     sim.close()
+
+
+def dam(res: dict):
+    """The dam break over DAM_BREAK_FRAMES frames: statistics, ids and owned counts frame by frame."""
     scene = dam_break_small()
-    sim = DistributedSimulator(scene, "cpu")
+    sim = DistributedSimulator(scene, DEVICE)
     stats, ids_ok, owned = [], [], []
     for _ in range(DAM_BREAK_FRAMES):
         sim.step()
@@ -99,9 +111,30 @@ def main(out: Path):
     if sim.rank == 0:
         res.update(stats=np.array(stats), ids_ok=np.array(ids_ok), owned=np.array(owned), migrations=migrations,
                    rebalances=sim.rebalances, count=sim.particle_count)
-        np.savez(out / f"dist_{sim.size}.npz", **res)
     sim.close()
 
 
+PARTS = {"bodies": bodies, "idle": idle_rank, "exact": exact, "oil": oil, "dam": dam}
+
+
+def main(out: Path, parts: list[str]):
+    from mpi4py import MPI
+
+    res = {}
+    for part in parts:
+        PARTS[part](res)
+    sim = DistributedSimulator(narrow_column(), DEVICE)  # (the transfer is chosen before any particle moves)
+    comm = sim.comm
+    res["devices"] = np.array(comm.allgather(str(sim.device)))
+    res["transfers"] = np.array(comm.allgather(sim.transfer.name))
+    support = mpi_cuda_support()
+    res["mpi_cuda_support"] = -1 if support is None else int(support)
+    res["mpi_library"] = MPI.Get_library_version()
+    sim.close()
+    if comm.Get_rank() == 0:
+        np.savez(out, **res)
+
+
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    DEVICE = sys.argv[2]
+    main(Path(sys.argv[1]), sys.argv[3:] or list(PARTS))

@@ -1,10 +1,14 @@
-"""Distributed runs over MPI (pbf_warp.distributed): 2 and 3 CPU ranks against the single-rank run.
+"""Distributed runs over MPI (pbf_warp.distributed): 2 and 3 ranks against the single-rank run, on the CPU and,
+where there is a CUDA device, on CUDA (every rank of this host on cuda:0 if it has one GPU: all the device code
+paths of a distributed run, exchanges staged through the host).
 
-The MPI runs go through mpiexec in subprocesses (tests/mpi_worker.py, and the command line), once per rank
-count for the whole module; the single-rank references run here. They are skipped only where mpi4py cannot be
-imported at all.
+The MPI runs go through mpiexec in subprocesses (tests/mpi_worker.py, and the command line), once per device and
+rank count for the whole module; the single-rank references run here, on the same device. The CPU runs are skipped
+only where mpi4py cannot be imported at all; the CUDA runs are skipped without a CUDA device, and fail (not skip)
+where there is one but no mpi4py or mpiexec.
 """
 
+import importlib.metadata
 import importlib.util
 import os
 import shutil
@@ -15,36 +19,54 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import (BODY_FRAMES, DAM_BREAK_FRAMES, EXACT_FRAMES, dam_break_small, dam_break_stats, floating_balls,
-                     narrow_column, oil_water_small, wide_tank)
+from helpers import (BODY_FRAMES, CUDA, DAM_BREAK_FRAMES, EXACT_FRAMES, dam_break_small, dam_break_stats,
+                     floating_balls, narrow_column, oil_water_small, requires_cuda, wide_tank)
 from pbf_warp.cli import main
 from pbf_warp.decomposition import balanced_bounds, exchange_schedule, halo_depths
+from pbf_warp.mpi_transfer import MPI_CUDA_ENV, choose_direct, mpi_cuda_setting
 from pbf_warp.simulator import Simulator
 
 HERE = Path(__file__).parent
 HAVE_MPI4PY = importlib.util.find_spec("mpi4py") is not None
-requires_mpi = pytest.mark.skipif(not HAVE_MPI4PY, reason="mpi4py cannot be imported here")
+# with a CUDA device the MPI tests run, and fail without mpi4py: a GPU machine must not pass them by skipping
+requires_mpi = pytest.mark.skipif(not HAVE_MPI4PY and not CUDA, reason="mpi4py cannot be imported here")
+CPU_RUNS = [pytest.param(("cpu", 2), id="cpu-2"), pytest.param(("cpu", 3), id="cpu-3")]
+CUDA_RUNS = [pytest.param(("cuda", 2), id="cuda-2", marks=requires_cuda),
+             pytest.param(("cuda", 3), id="cuda-3", marks=requires_cuda)]
+DEVICES = ["cpu", pytest.param("cuda", marks=requires_cuda)]
 
 
 def _mpiexec() -> str:
-    """The mpiexec beside this Python (the mpich wheel's), else the first on PATH."""
-    here = Path(sys.executable).parent / "mpiexec"
-    found = str(here) if here.exists() else shutil.which("mpiexec")
+    """PBF_WARP_MPIEXEC if set, else the mpiexec beside this Python (a venv's), the one the mpich wheel installed
+    (from its file list: a venv, --user or --prefix install; or bin/ beside the folder mpi4py was imported from,
+    where pip install --target puts the scripts of a PYTHONPATH install), else the first on PATH."""
+    assert HAVE_MPI4PY, "mpi4py cannot be imported: pip install 'pbf-warp[mpi]' (mpi4py and the mpich wheel)"
+    candidates = [os.environ.get("PBF_WARP_MPIEXEC"), str(Path(sys.executable).parent / "mpiexec")]
+    try:
+        candidates += [str(f.locate()) for f in importlib.metadata.files("mpich") or () if f.name == "mpiexec"]
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    candidates.append(str(Path(importlib.util.find_spec("mpi4py").origin).parent.parent / "bin" / "mpiexec"))
+    candidates.append(shutil.which("mpiexec"))
+    found = next((c for c in candidates if c and os.path.isfile(c) and os.access(c, os.X_OK)), None)
     assert found, "mpi4py is installed but no mpiexec was found (pip install 'pbf-warp[mpi]' brings one)"
     return found
 
 
-def _env():
+def _env(**extra):
     env = dict(os.environ)
     env.setdefault("PBF_WARP_CPU_THREADS", "1")
-    # the checkout under test ahead of any installed pbf_warp, also for runs whose cwd is elsewhere
+    env.pop(MPI_CUDA_ENV, None)  # the default (auto) unless a test sets it
+    env.update(extra)
+    # the checkout under test ahead of any installed pbf_warp, also for runs whose cwd is elsewhere; the rest of
+    # PYTHONPATH (where warp, mpi4py, usd may be installed) kept
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(HERE.parent), env.get("PYTHONPATH", "")])
     return env
 
 
-def mpirun(ranks: int, *args, cwd=None, timeout=120):
+def mpirun(ranks: int, *args, cwd=None, timeout=180, env=None):
     return subprocess.run([_mpiexec(), "-n", str(ranks), sys.executable, *args], capture_output=True, text=True,
-                          env=_env(), cwd=cwd, timeout=timeout)
+                          env=_env(**(env or {})), cwd=cwd, timeout=timeout)
 
 
 # -- without MPI
@@ -96,58 +118,145 @@ def test_distributed_bad_use(capsys):
         assert len(err.splitlines()) == 1 and "--distributed" in err
 
 
-# -- 2 and 3 CPU ranks
+def test_mpi_cuda_setting(monkeypatch):
+    """PBF_WARP_MPI_CUDA picks how the exchanges reach MPI (auto by default); the flag / argument wins over it;
+    staged and direct are taken as they are, auto goes direct only on a CUDA device with a CUDA-aware MPI."""
+    import warp as wp
+
+    monkeypatch.delenv(MPI_CUDA_ENV, raising=False)
+    assert mpi_cuda_setting() == "auto"
+    for value, setting in (("staged", "staged"), ("direct", "direct"), (" Direct ", "direct"), ("auto", "auto")):
+        monkeypatch.setenv(MPI_CUDA_ENV, value)
+        assert mpi_cuda_setting() == setting
+    assert mpi_cuda_setting("staged") == "staged"  # the flag over the variable (direct here)
+    cpu = wp.get_device("cpu")
+    assert choose_direct("direct", cpu) and not choose_direct("staged", cpu) and not choose_direct("auto", cpu)
 
 
-@pytest.fixture(scope="module")
-def references():
-    """Single-rank runs: the wide tank after EXACT_FRAMES frames, the dam break's statistics frame by frame. They
-    also compile the kernels into Warp's cache before the ranks start (and the distributed module's)."""
+def test_mpi_cuda_bad_values(monkeypatch, capsys):
+    """A bad PBF_WARP_MPI_CUDA or --mpi-cuda: one line naming the variable or the flag, exit 2, before MPI starts;
+    --mpi-cuda without --distributed too."""
+    from pbf_warp.mpi_transfer import DistributedError
+
+    monkeypatch.setenv(MPI_CUDA_ENV, "gpu")
+    with pytest.raises(DistributedError, match=f"^{MPI_CUDA_ENV}='gpu': expected one of auto, staged, direct$"):
+        mpi_cuda_setting()
+    for argv, name in ((["run", "dam_break", "--distributed", "--mpi-cuda", "gpu"], "--mpi-cuda"),
+                       (["run", "dam_break", "--mpi-cuda", "staged", "--frames", "0"], "--mpi-cuda")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and name in err and "Traceback" not in err
+
+
+@requires_mpi
+def test_mpi_cuda_bad_variable_under_mpiexec(tmp_path):
+    """mpiexec -n 2 pbf-warp run --distributed with PBF_WARP_MPI_CUDA=gpu: exit 2, one line naming the variable
+    (rank 0's; the other rank leaves quietly), nothing written."""
+    r = mpirun(2, "-m", "pbf_warp.cli", "run", "dam_break", "--distributed", "--frames", "1", "--out",
+               str(tmp_path / "d.usd"), cwd=tmp_path, env={MPI_CUDA_ENV: "gpu"})
+    err = r.stderr.strip()
+    assert r.returncode == 2, err[-3000:]
+    assert len(err.splitlines()) == 1 and MPI_CUDA_ENV in err and "Traceback" not in err, err
+    assert not (tmp_path / "d.usd").exists()
+
+
+# -- 2 and 3 ranks: on the CPU, and on CUDA where there is a device
+
+
+_CACHE: dict = {}
+
+
+@pytest.fixture(scope="module", params=CPU_RUNS + CUDA_RUNS)
+def case(request):
+    """(device, ranks) of a distributed run compared with the single-rank run on the same device."""
+    return request.param
+
+
+def _references(device: str) -> dict:
+    """Single-rank runs on device: the wide tank and oil and water after EXACT_FRAMES frames, the dam break's
+    statistics frame by frame, the floating balls and the narrow column after BODY_FRAMES frames. They also compile
+    the kernels into Warp's cache before the ranks start (and the distributed module's)."""
+    key = ("references", device)
+    if key in _CACHE:
+        return _CACHE[key]
     import warp as wp
 
     from pbf_warp.kernels import distributed as kernels
 
-    wp.load_module(kernels, device="cpu")
-    sim = Simulator(wide_tank(), "cpu")
+    wp.load_module(kernels, device=device)
+    sim = Simulator(wide_tank(), device)
     for _ in range(EXACT_FRAMES):
         sim.step()
-    oil = Simulator(oil_water_small(), "cpu")
+    oil = Simulator(oil_water_small(), device)
     for _ in range(EXACT_FRAMES):
         oil.step()
     scene = dam_break_small()
-    dam = Simulator(scene, "cpu")
+    dam = Simulator(scene, device)
     stats = []
     for _ in range(DAM_BREAK_FRAMES):
         dam.step()
         stats.append(dam_break_stats(dam.positions(), dam.densities(), scene))
-    balls, column = Simulator(floating_balls(), "cpu"), Simulator(narrow_column(), "cpu")
+    balls, column = Simulator(floating_balls(), device), Simulator(narrow_column(), device)
     for _ in range(BODY_FRAMES):
         balls.step()
         column.step()
-    return {"wide_x": sim.positions(), "oil_x": oil.positions(), "stats": np.array(stats), "count": dam.particle_count,
-            "balls_x": balls.positions(), "balls_ids": balls.body_ids(), "balls_transforms": balls.body_transforms(),
-            "balls_rest_centre": balls.body_rest_centers(), "column_x": column.positions(),
-            "column_centre": column.body_transforms()[0]}
+    _CACHE[key] = {"wide_x": sim.positions(), "oil_x": oil.positions(), "stats": np.array(stats),
+                   "count": dam.particle_count, "balls_x": balls.positions(), "balls_ids": balls.body_ids(),
+                   "balls_transforms": balls.body_transforms(), "balls_rest_centre": balls.body_rest_centers(),
+                   "column_x": column.positions(), "column_centre": column.body_transforms()[0]}
+    return _CACHE[key]
+
+
+def _worker(tmp_path_factory, device: str, ranks: int, *parts: str, mpi_cuda: str | None = None) -> dict:
+    """tests/mpi_worker.py under mpiexec (after the references on that device, which compiled the kernels)."""
+    key = ("worker", device, ranks, parts, mpi_cuda)
+    if key not in _CACHE:
+        _references(device)
+        out = tmp_path_factory.mktemp("mpi") / f"dist_{device}_{ranks}.npz"
+        r = mpirun(ranks, str(HERE / "mpi_worker.py"), str(out), device, *parts,
+                   env={MPI_CUDA_ENV: mpi_cuda} if mpi_cuda else None)
+        assert r.returncode == 0, r.stderr[-3000:]
+        _CACHE[key] = dict(np.load(out))
+    return _CACHE[key]
 
 
 @pytest.fixture(scope="module")
-def distributed(tmp_path_factory, references):
-    """tests/mpi_worker.py under mpiexec with 2 and 3 ranks (after the references, which compiled the kernels)."""
-    out = tmp_path_factory.mktemp("mpi")
-    runs = {}
-    for ranks in (2, 3):
-        r = mpirun(ranks, str(HERE / "mpi_worker.py"), str(out))
-        assert r.returncode == 0, r.stderr[-3000:]
-        runs[ranks] = dict(np.load(out / f"dist_{ranks}.npz"))
-    return runs
+def references(case):
+    return _references(case[0])
+
+
+@pytest.fixture(scope="module")
+def distributed(tmp_path_factory, case):
+    return _worker(tmp_path_factory, *case)
 
 
 @requires_mpi
-@pytest.mark.parametrize("ranks", [2, 3])
-def test_particle_count_conserved(distributed, references, ranks):
+def test_ranks_on_their_devices(distributed, case):
+    """Rank k runs on cuda:k % GPUs (so several share cuda:0 on a one-GPU host) or on the CPU; by default (auto)
+    the exchanges are staged through the host, since the MPI here (the mpich wheel, built without GPU support)
+    says it takes no CUDA memory: the query found the library's answer rather than guessing."""
+    device, ranks = case
+    if device == "cuda":
+        import warp as wp
+
+        gpus = wp.get_cuda_device_count()
+        assert distributed["devices"].tolist() == [f"cuda:{k % gpus}" for k in range(ranks)]
+    else:
+        assert distributed["devices"].tolist() == ["cpu"] * ranks
+    support, library = int(distributed["mpi_cuda_support"]), str(distributed["mpi_library"])
+    print(f"{device}, {ranks} ranks: MPIX CUDA support query {support}; {library.splitlines()[0]}")
+    assert support in (0, 1)  # MPICH and Open MPI both answer
+    if "MPICH" in library and "--with-cuda" not in library:
+        assert support == 0
+    expected = "direct" if device == "cuda" and support == 1 else "staged"
+    assert distributed["transfers"].tolist() == [expected] * ranks
+
+
+@requires_mpi
+def test_particle_count_conserved(distributed, references):
     """Through every migration and rebalance, the ranks own exactly the scene's particles: the ids gathered each
     frame are 0 .. N-1, each once, and the owned counts sum to N."""
-    run = distributed[ranks]
+    run = distributed
     assert run["migrations"] > 100 and run["rebalances"] >= 1  # particles did cross the borders
     assert run["ids_ok"].all() and len(run["ids_ok"]) == DAM_BREAK_FRAMES
     assert np.all(run["owned"].sum(axis=1) == references["count"])
@@ -158,39 +267,39 @@ def test_particle_count_conserved(distributed, references, ranks):
 
 
 @requires_mpi
-@pytest.mark.parametrize("ranks", [2, 3])
-def test_matches_single_rank_to_rounding(distributed, references, ranks):
+def test_matches_single_rank_to_rounding(distributed, references, case):
     """Over a frame the distributed run is the single-rank one up to float rounding (the neighbour sums run in
     another order), on a tank wide enough that each rank holds only part of it; without refreshing the ghosts
     between passes (a halo too shallow for the substep) the same comparison fails. The ranks start without spare
     particle slots, so their arrays are reallocated on the way."""
-    run, ref = distributed[ranks], references["wide_x"]
+    run, ref = distributed, references["wide_x"]
     assert np.array_equal(run["exact_id"], np.arange(len(ref)))
     assert np.all(run["exact_ghosts"] < 0.7 * len(ref))  # no rank holds the whole tank
     assert run["exact_grown"] > 0  # and the ranks' arrays grew on the way (no spare slots to start with)
     exact = np.abs(run["exact_x"] - ref).max()
     stale = np.abs(run["norefresh_x"] - ref).max()
+    print(f"{case}: wide tank within {exact:.2e} m of the single-rank run, without refreshes {stale:.2e} m")
     assert exact < 2e-6, exact  # [m]; h = 4 cm
     assert stale > 5e-6, stale
 
 
 @requires_mpi
-@pytest.mark.parametrize("ranks", [2, 3])
-def test_two_densities_match_single_rank(distributed, references, ranks):
+def test_two_densities_match_single_rank(distributed, references):
     """Oil and water (the multiphase solve, per-particle masses carried by migration) over a frame: the single-rank
     run up to float rounding."""
-    run, ref = distributed[ranks], references["oil_x"]
+    run, ref = distributed, references["oil_x"]
     assert np.array_equal(run["oil_id"], np.arange(len(ref)))
     assert np.abs(run["oil_x"] - ref).max() < 2e-6  # [m]; h = 3.2 cm
 
 
 @requires_mpi
-@pytest.mark.parametrize("ranks", [2, 3])
-def test_dam_break_matches_single_rank(distributed, references, ranks):
+def test_dam_break_matches_single_rank(distributed, references, case):
     """The dam break (r = 8 mm) up to the far wall: surge front, mean density and density error
     mean |rho / rho0 - 1| within 1 % of the single-rank run's at every frame."""
-    d, s = distributed[ranks]["stats"], references["stats"]
+    d, s = distributed["stats"], references["stats"]
     assert d.shape == s.shape
+    print(f"{case}: dam break front within {np.abs(d[:, 0] / s[:, 0] - 1.0).max():.2e}, mean density within "
+          f"{np.abs(d[:, 1] / s[:, 1] - 1.0).max():.2e}, density error within {np.abs(d[:, 2] - s[:, 2]).max():.2e}")
     assert np.all(np.abs(d[:, 0] / s[:, 0] - 1.0) < 0.01)  # front [m]
     assert np.all(np.abs(d[:, 1] / s[:, 1] - 1.0) < 0.01)  # mean density / rho0
     assert np.all(np.abs(d[:, 2] - s[:, 2]) < 0.01)  # density error, within 1 % of rho0
@@ -198,12 +307,14 @@ def test_dam_break_matches_single_rank(distributed, references, ranks):
 
 
 @requires_mpi
-def test_distributed_stage_opens_like_single_rank(tmp_path, references):
+@pytest.mark.parametrize("device", DEVICES)
+def test_distributed_stage_opens_like_single_rank(tmp_path, device):
     """mpiexec -n 2 pbf-warp run dam_break --distributed writes one stage with the single-rank stage's prims,
-    every particle with its id, and positions close to the single-rank run's."""
+    every particle with its id, and positions close to the single-rank run's (on the same device)."""
     from pxr import Usd, UsdGeom
 
-    args = ["run", "dam_break", "--set", "particles.radius=0.008", "--frames", "3", "--quiet"]
+    references = _references(device)
+    args = ["run", "dam_break", "--set", "particles.radius=0.008", "--frames", "3", "--quiet", "--device", device]
     r = mpirun(2, "-m", "pbf_warp.cli", *args, "--distributed", "--out", str(tmp_path / "d.usd"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     assert main([*args, "--out", str(tmp_path / "s.usd")]) == 0
@@ -227,13 +338,12 @@ def test_distributed_stage_opens_like_single_rank(tmp_path, references):
 
 
 @requires_mpi
-@pytest.mark.parametrize("ranks", [2, 3])
-def test_bodies_across_ranks_match_single_rank(distributed, references, ranks):
+def test_bodies_across_ranks_match_single_rank(distributed, references, case):
     """Styrofoam balls thrown into a water layer, a rank border through a ball (2 ranks: the middle one; 3 ranks:
     the outer two), over BODY_FRAMES frames: every particle, each body's centre of mass and rotation are the
     single-rank run's up to float rounding, and no particle is lost or duplicated. Without goal positions for a
     body's ghosts (the control) the straddling balls come out 100 times as far off."""
-    run = distributed[ranks]
+    run, ranks = distributed, case[1]
     ids, (centre, quat) = references["balls_ids"], references["balls_transforms"]
     straddling = run["body_owners"] >= 2
     assert straddling.sum() == (1 if ranks == 2 else 2), run["body_owners"]
@@ -244,10 +354,12 @@ def test_bodies_across_ranks_match_single_rank(distributed, references, ranks):
     err = np.abs(run["body_x"] - references["balls_x"])
     control = np.abs(run["body_noghost_x"] - references["balls_x"])
     worst = max(control[ids == b].max() for b in np.nonzero(straddling)[0])
-    print(f"{ranks} ranks: body particles within {err.max():.2e} m of the single-rank run, the control {worst:.2e} m")
-    # [m]; r = 1 cm, h = 4 cm. Measured after 2 frames: 1.0e-5 (2 ranks) and 2.9e-6 m (3 ranks) with the cell-grid
-    # search (3.6e-6 and 1.6e-6 with wp.HashGrid's neighbour order), the control 9.7e-4 and 3.8e-4 m: rounding,
-    # amplified by the straddling ball's rotation, stays at least 10 times below a missing goal position
+    print(f"{case}: body particles within {err.max():.2e} m of the single-rank run, the control {worst:.2e} m; "
+          f"centres within {np.abs(run['body_centre'] - centre).max():.2e} m, quaternions "
+          f"{np.abs(run['body_quat'] - quat).max():.2e}")
+    # [m]; r = 1 cm, h = 4 cm. Measured on the CPU after 2 frames: 1.0e-5 (2 ranks) and 2.9e-6 m (3 ranks) with the
+    # cell-grid search (3.6e-6 and 1.6e-6 with wp.HashGrid's neighbour order), the control 9.7e-4 and 3.8e-4 m:
+    # rounding, amplified by the straddling ball's rotation, stays at least 10 times below a missing goal position
     assert err.max() < 3e-5, err.max()
     assert np.abs(run["body_centre"] - centre).max() < 5e-6
     assert np.abs(run["body_quat"] - quat).max() < 2e-4  # (x, y, z, w) [-]
@@ -255,11 +367,10 @@ def test_bodies_across_ranks_match_single_rank(distributed, references, ranks):
 
 
 @requires_mpi
-@pytest.mark.parametrize("ranks", [2, 3])
-def test_bodies_across_ranks_stay_rigid(distributed, ranks):
+def test_bodies_across_ranks_stay_rigid(distributed):
     """Every body's particles keep their distances (the whole body matched to one transform on every rank), and
     the exported transform carries each body particle from its rest offset to where it is."""
-    run = distributed[ranks]
+    run = distributed
     ids, x0, x = run["body_ids"], run["body_x0"], run["body_x"]
     for b in range(len(run["body_centre"])):
         p0, p = x0[ids == b].astype(np.float64), x[ids == b].astype(np.float64)
@@ -273,23 +384,41 @@ def test_bodies_across_ranks_stay_rigid(distributed, ranks):
 
 
 @requires_mpi
-def test_bodies_with_a_rank_without_particles(distributed, references):
+@pytest.mark.parametrize("device", DEVICES)
+def test_bodies_with_a_rank_without_particles(tmp_path_factory, device):
     """3 ranks on the narrow column: the middle rank owns nothing but takes part in every exchange and matching
     (no deadlock), and the box across the other two ends where the single-rank run puts it."""
-    run = distributed[3]
+    run, references = _worker(tmp_path_factory, device, 3), _references(device)
     assert sorted(run["idle_owned"].tolist())[0] == 0 and np.all(np.sort(run["idle_owned"])[1:] > 0)
     assert np.abs(run["idle_x"] - references["column_x"]).max() < 1e-6  # [m]; r = 1 cm
     assert np.abs(run["idle_centre"] - references["column_centre"]).max() < 1e-6
 
 
 @requires_mpi
-def test_distributed_stage_with_bodies(tmp_path):
+def test_direct_transfers_match_staged_bitwise(tmp_path_factory):
+    """PBF_WARP_MPI_CUDA=direct on the CPU: the exchanges between passes hand the device arrays (Warp's, through
+    DLPack) to MPI instead of copying through the host buffers, and every particle and body ends bitwise where the
+    staged run puts it (the same values moved another way), bodies and the x* refreshes, with arrays growing on
+    the way and, on 3 ranks, a rank that holds nothing."""
+    for ranks, parts in ((2, ("bodies", "exact")), (3, ("idle",))):
+        staged = _worker(tmp_path_factory, "cpu", ranks)
+        direct = _worker(tmp_path_factory, "cpu", ranks, *parts, mpi_cuda="direct")
+        assert direct["transfers"].tolist() == ["direct"] * ranks and staged["transfers"].tolist() == ["staged"] * ranks
+        keys = [k for k in direct if k.split("_")[0] in ("body", "exact", "norefresh", "idle")]
+        assert len(keys) >= (10 if ranks == 2 else 3)
+        for k in keys:
+            assert np.array_equal(direct[k], staged[k]), k
+
+
+@requires_mpi
+@pytest.mark.parametrize("device", DEVICES)
+def test_distributed_stage_with_bodies(tmp_path, device):
     """mpiexec -n 2 pbf-warp run styrofoam --distributed (a ball on the rank border): the stage's body Xforms,
     their material and rest centre, and the particles' body ids are the single-rank stage's; the transforms at
     every frame to float rounding."""
     from pxr import Usd, UsdGeom
 
-    args = ["run", "styrofoam", "--set", "particles.radius=0.008", "--frames", "6", "--quiet"]
+    args = ["run", "styrofoam", "--set", "particles.radius=0.008", "--frames", "6", "--quiet", "--device", device]
     r = mpirun(2, "-m", "pbf_warp.cli", *args, "--distributed", "--out", str(tmp_path / "d.usd"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     assert main([*args, "--out", str(tmp_path / "s.usd")]) == 0
@@ -307,6 +436,7 @@ def test_distributed_stage_with_bodies(tmp_path):
         samples = lambda x, op: [x.GetPrim().GetAttribute(op).Get(t) for t in range(7)]  # noqa: E731
         td, ts = (np.array([list(v) for v in samples(x, "xformOp:translate")]) for x in (xd, xs))
         qd, qs = (np.array([[q.GetReal(), *q.GetImaginary()] for q in samples(x, "xformOp:orient")]) for x in (xd, xs))
+        print(f"{device}: body {b} translate within {np.abs(td - ts).max():.2e} m, orient {np.abs(qd - qs).max():.2e}")
         assert np.abs(td - ts).max() < 2e-6  # [m]; r = 8 mm
         assert np.abs(qd - qs).max() < 1e-4  # [-]
         turned.append(2 * np.abs(qs[-1, 1:]).max())  # a lower bound of the angle turned [rad]
