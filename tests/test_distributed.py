@@ -65,7 +65,11 @@ def _env(**extra):
 
 
 def mpirun(ranks: int, *args, cwd=None, timeout=180, env=None):
-    return subprocess.run([_mpiexec(), "-n", str(ranks), sys.executable, *args], capture_output=True, text=True,
+    mpiexec = _mpiexec()
+    # MPICH's hydra: every rank on this host, started by fork and reached through localhost (no ssh, no name
+    # lookup of the host: a machine without network runs it the same; fine as root)
+    local = ["-launcher", "fork", "-hosts", "localhost"] if (Path(mpiexec).parent / "mpiexec.hydra").exists() else []
+    return subprocess.run([mpiexec, *local, "-n", str(ranks), sys.executable, *args], capture_output=True, text=True,
                           env=_env(**(env or {})), cwd=cwd, timeout=timeout)
 
 
