@@ -127,11 +127,12 @@ def main():
                                                 c, 1.0], [s.x_iter]),
     }
     if args.variants and not dev.is_cuda:
-        for tag, flags in (("-ffast-math", "-march=native -ffast-math"),):
+        flags = wp.config.cpu_compiler_flags
+        for tag, opts in (("-ffast-math", {"cpu_compiler_flags": flags + " -ffast-math"}),
+                          ("-O3", {"optimization_level": 3})):
             for name in ("lambda", "delta", "lambda[several]"):
                 kernel, inputs, outputs = passes[name]
-                variant = wp.kernel(kernel.func, module="unique", enable_backward=False,
-                                    module_options={"cpu_compiler_flags": flags})
+                variant = wp.kernel(kernel.func, module="unique", enable_backward=False, module_options=opts)
                 passes[f"{name}[{tag}]"] = (variant, inputs, outputs)
     if args.variants and dev.is_cuda:
         # the solver's two heaviest kernels compiled with other options, each in a module of its own
