@@ -166,6 +166,9 @@ class UsdExporter:
         self._last_time: int | None = None
         self._stride: int | None = None
         self._slot_arrays: dict = {}  # (slot, name) -> a Warp CPU array over the slot's view, for wp.copy
+        self._pinned = None  # pinned.HostRegistration of the slots, when the frames come from a CUDA device
+        self._events: dict = {}  # slot -> the wp.Event recorded after the copies into it
+        self._pending = None  # (slot, header, event): the last frame, copied asynchronously, not yet handed over
 
     # -- the caller's side
     def __enter__(self):
@@ -236,8 +239,11 @@ class UsdExporter:
         """Hand the simulator's current state to the writers, at ``time_code`` (default: ``sim.frame``).
 
         Where ``sim.export_arrays()`` gives them (Simulator's: its Warp arrays of positions, velocities and
-        densities, not copies) each array is copied once, by ``wp.copy``, from the device straight into a free slot of the shared
-        queue; otherwise ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy arrays) are copied
+        densities, not copies) each array is copied once, by ``wp.copy``, from the device straight into a free slot
+        of the shared queue. From a CUDA device the slots are page-locked (pbf_warp.pinned), so the copy runs
+        asynchronously in stream order, after the frame's kernels and before the next frame's, and the frame goes
+        to the writers at the next call (or flush/close), once an event recorded after it has completed: the
+        simulation does not wait for the copy. Otherwise ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy arrays) are copied
         into it. On the first frame also ``sim.particle_radius``, ``sim.material_ids()``, ``sim.material_names``
         and ``sim.scene``. Waits only when every slot is taken (the writers fell behind).
         """
@@ -248,6 +254,7 @@ class UsdExporter:
         self._raise_writer_error()
         t = self._check_time(sim.frame if time_code is None else time_code)
         t0 = time.perf_counter()
+        self._submit_pending()  # the last frame's copy, one frame of simulation ago: done by now
         source = getattr(sim, "export_arrays", None)
         arrays = source() if source is not None else None
         if arrays is not None:  # Warp arrays, copied below, once a slot is free
@@ -266,6 +273,7 @@ class UsdExporter:
             )
         if not self._queue.is_set_up:
             self._set_up_queue()
+            self._pin_slots(arrays)
         t1 = time.perf_counter()
         try:
             slot, views = self._queue.acquire()  # waits only when every slot is taken
@@ -274,12 +282,12 @@ class UsdExporter:
         self._take_replies()
         self._raise_writer_error()
         t2 = time.perf_counter()
-        self._copy_into(slot, views, arrays)
-        try:
-            self._queue.submit(slot, (t, self._first_time, self._stride or 1))
-        except usd_writer.WriterDied:
-            self._take_replies()
-            self._raise_writer_error()
+        event = self._copy_into(slot, views, arrays)
+        header = (t, self._first_time, self._stride or 1)
+        if event is None:
+            self._submit(slot, header)
+        else:
+            self._pending = (slot, header, event)
         self._last_time = t
         self._frames_handed += 1
         t3 = time.perf_counter()
@@ -287,8 +295,42 @@ class UsdExporter:
         self.timings.wait += t2 - t1
         self.timings.stall_max = max(self.timings.stall_max, t3 - t0)
 
+    def _submit(self, slot: int, header):
+        try:
+            self._queue.submit(slot, header)
+        except usd_writer.WriterDied:
+            self._take_replies()
+            self._raise_writer_error()
+
+    def _submit_pending(self):
+        """Hand the frame whose copy was left in flight to the writers, once the copy has completed."""
+        if self._pending is None:
+            return
+        import warp as wp
+
+        slot, header, event = self._pending
+        self._pending = None
+        wp.synchronize_event(event)
+        self._submit(slot, header)
+
+    def _pin_slots(self, arrays: dict):
+        """Page-lock the shared slots where the frames come from a CUDA device (pbf_warp.pinned)."""
+        device = next((a.device for a in arrays.values() if getattr(getattr(a, "device", None), "is_cuda", False)),
+                      None)
+        if device is not None:
+            from .pinned import HostRegistration
+
+            self._pinned = HostRegistration(device, *self._queue.region_span())
+
+    @property
+    def pinned(self) -> bool:
+        """Whether the frames' device-to-host copies go into page-locked slots, asynchronously."""
+        return self._pinned is not None and self._pinned.ok
+
     def _copy_into(self, slot: int, views: dict, arrays: dict):
-        """Copy each array (Warp, on any device, or numpy) into the slot's view of the same name: one copy each."""
+        """Copy each array (Warp, on any device, or numpy) into the slot's view of the same name: one copy each.
+        Returns the event to wait for before the writers may read the slot (asynchronous copies from a CUDA device
+        into page-locked slots), or None when the copies are done."""
         wp = device = None
         for name, a in arrays.items():
             if isinstance(a, np.ndarray) or not hasattr(a, "device"):
@@ -306,8 +348,15 @@ class UsdExporter:
             wp.copy(dst, a)
             if a.device.is_cuda:
                 device = a.device
-        if device is not None:  # a device-to-host copy into pageable memory: done before the writer reads it
-            wp.synchronize_device(device)
+        if device is not None:
+            if self.pinned:  # asynchronous: an event after the copies tells when the writers may read the slot
+                event = self._events.get(slot)
+                if event is None:
+                    event = self._events[slot] = wp.Event(device)
+                device.stream.record_event(event)
+                return event
+            wp.synchronize_device(device)  # a copy into pageable memory: done before the writer reads it
+        return None
 
     def flush(self):
         """Wait until every frame handed over so far is on disk and named by the root layer (or the writer
@@ -315,6 +364,7 @@ class UsdExporter:
         self._raise_writer_error()
         if not self.is_open:
             return
+        self._submit_pending()
         while self.frames_written < self._frames_before + self._frames_handed and self._error is None:
             try:
                 self._queue.poll(usd_writer.PARENT_CHECK_S)
@@ -327,13 +377,25 @@ class UsdExporter:
         """Write every frame handed over so far, stop the writer, and raise any error it met."""
         if not self.is_open:
             return
-        self._shut_queue()
+        if self._error is None:
+            self._submit_pending()  # (a writer's error is raised from here, the writers shut first)
+        if self.is_open:
+            self._shut_queue()
         if not self._error_reported:
             self._raise_writer_error()
 
     def _shut_queue(self):
         """Close the writers (each writes what it was handed first) and take their last replies."""
         q, self._queue = self._queue, None
+        if self._pending is not None:  # not handed over (a writer failed): its copy must still end before the
+            import warp as wp  # slots are unlocked and unmapped
+
+            wp.synchronize_event(self._pending[2])
+            self._pending = None
+        if self._pinned is not None:
+            self._pinned.release()
+            self._pinned = None
+        self._events = {}
         try:
             q.close()
         except usd_writer.WriterDied:

@@ -231,6 +231,13 @@ class FrameQueue:
         self._free = list(range(self.slot_count))
         return self._region.static
 
+    def region_span(self) -> tuple[int, int]:
+        """The shared region's address and size [bytes] in this process (after set_up)."""
+        view = np.frombuffer(self._region.map, np.uint8)
+        span = (view.ctypes.data, view.nbytes)
+        del view  # no export of the mapping is kept (it could not be closed)
+        return span
+
     @property
     def died(self) -> str | None:
         """Why the first writer that ended unasked ended, or None."""

@@ -78,3 +78,33 @@ def test_cuda_runs_repeat_bitwise():
     same = np.array_equal(a.positions(), b.positions()) and np.array_equal(a.velocities(), b.velocities())
     print(f"two CUDA runs bitwise equal: {same}")
     assert same
+
+
+@pytest.mark.parametrize("pinned", ["1", "0"])
+def test_export_from_cuda_writes_each_frame_as_handed_over(tmp_path, monkeypatch, pinned):
+    """From a CUDA device the exporter's slots are page-locked (pbf_warp.pinned) and each frame's copy runs
+    asynchronously, handed to the writers a frame later; every frame on disk must still be, bit for bit, the one
+    handed over, not a later one's (the next frame's kernels run after the copy in stream order). The same with
+    PBF_WARP_EXPORT_PINNED=0 (pageable slots, each copy waited for)."""
+    import warp as wp
+    from pxr import Usd, UsdGeom
+
+    monkeypatch.setenv("PBF_WARP_EXPORT_PINNED", pinned)
+    sim = pbf.Simulator(pbf.load_scene("dam_break", overrides={"particles.radius": 0.008}), device="cuda")
+    snaps = {}
+    path = tmp_path / "d.usd"
+    with pbf.UsdExporter(path, fps=60, writers=2) as usd:
+        for _ in range(8):
+            sim.step()
+            usd.write_frame(sim)
+            # device-side copies, in stream order after the export's: read back only at the end, so that nothing
+            # synchronises the host between the frames
+            snaps[sim.frame] = {k: wp.clone(a) for k, a in sim.export_arrays().items()}
+            assert usd.pinned == (pinned == "1")
+    pts = UsdGeom.Points(Usd.Stage.Open(str(path)).GetPrimAtPath("/World/Fluid"))
+    rho = pts.GetPrim().GetAttribute("primvars:density")
+    assert sorted(snaps) == [int(t) for t in pts.GetPointsAttr().GetTimeSamples()]
+    for k, s in snaps.items():
+        np.testing.assert_array_equal(np.asarray(pts.GetPointsAttr().Get(k), np.float32), s["x"].numpy())
+        np.testing.assert_array_equal(np.asarray(pts.GetVelocitiesAttr().Get(k), np.float32), s["v"].numpy())
+        np.testing.assert_array_equal(np.asarray(rho.Get(k), np.float32), s["rho"].numpy())
