@@ -9,11 +9,12 @@
 # cleared: a cell's start is trusted only if the slot it names lies in the cell (key[start] == cell), which a stale
 # entry of an emptied cell cannot satisfy, since no slot holds that key any more.
 #
-# A query then visits the 27 cells around a point, skipping those that lie farther than the radius (a quarter of
-# them on average, the corners and edges away from the point), and reads their slots, which lie together in memory: the
-# particles' data is sorted into slot order (kernels/pbf.py sort_by_cell), so a cell's particles are read from
-# consecutive addresses, with no gather through particle indices (Green 2008, "Particle Simulation using CUDA",
-# and most GPU SPH codes since, sort particles by cell for the same reason).
+# A query then visits the cells that reach within the radius of a point (27 with cells of h), skipping those that lie
+# farther (a quarter of them on average, the corners and edges away from the point), and reads their slots, which
+# lie together in memory: the particles' data is sorted into slot order (kernels/pbf.py sort_by_cell), so a cell's
+# particles are read from consecutive addresses, with no gather through particle indices; and since cells along x
+# have consecutive indices, a row of them is one range of slots, read in one loop. (Green 2008, "Particle
+# Simulation using CUDA", and most GPU SPH codes since, sort particles by cell for the same reason.)
 
 import warp as wp
 
