@@ -79,12 +79,21 @@ BUILTIN_MATERIALS: dict[str, Material] = {
         # body of oil together, which PBF's density constraint, resisting only compression, does not do
         Material("oil", FLUID, density=900.0, viscosity=0.05, vorticity=0.005, surface_tension=0.03,
                  color=(0.85, 0.7, 0.2)),
-        # milk tea: water with milk solids and sugar, ~1030 kg/m^3, a little thicker than water
-        Material("milk_tea", FLUID, density=1030.0, viscosity=0.02, vorticity=0.01, color=(0.78, 0.62, 0.45)),
+        # milk tea: water with milk solids and sugar, ~1030 kg/m^3, a little thicker than water. No artificial
+        # pressure s_corr (scorr_k = 0, the simulation's default is 0.1): it is not a physical term, and in the tea it
+        # was what held a pearl back. Every pair that a body moving through the tea shears closer than the rest
+        # spacing is pushed apart by it, a drag like a viscosity of some 2 Pa s (a pearl of 15 mm radius, 1150 kg/m^3,
+        # fell at 2.5 cm/s instead of the ~0.3 m/s of Newton drag in water-thin tea; benchmarks/boba_sinking.py
+        # tube=1, r = 3 mm: 0.14 m/s at 0.5 s without it). The tea at rest stays calm without it (boba_tea's cup
+        # without pearls, r = 3 mm, at 2 s: RMS speed 6.4 mm/s against 4.8 with it, the same densest particle)
+        Material("milk_tea", FLUID, density=1030.0, viscosity=0.02, vorticity=0.01, scorr_k=0.0,
+                 color=(0.78, 0.62, 0.45)),
         # expanded polystyrene beads: 30-50 kg/m^3
         Material("styrofoam", RIGID, density=40.0, viscosity=0.0, vorticity=0.0, color=(0.95, 0.95, 0.95)),
-        # tapioca pearls, cooked: ~1150 kg/m^3, so they sink in tea; coloured by speed, as the seed drew them
-        Material("boba", RIGID, density=1150.0, viscosity=0.0, vorticity=0.0, color=(0.12, 0.07, 0.05),
+        # tapioca pearls, cooked: ~1150 kg/m^3, so they sink in tea; coloured by speed, as the seed drew them. No
+        # s_corr (scorr_k = 0; a pair of two materials takes the mean of theirs): a body's particles are kept at their
+        # spacing by shape matching and cannot clump, and between a pearl and the fluid s_corr was a drag on it too
+        Material("boba", RIGID, density=1150.0, viscosity=0.0, vorticity=0.0, scorr_k=0.0, color=(0.12, 0.07, 0.05),
                  color_scheme=COLOR_VELOCITY),
     )
 }

@@ -80,7 +80,16 @@ def test_styrofoam_floats_high_and_boba_rests_on_the_floor():
     # floor layer beside it (m lambda 1.97e-7 against 2.33e-7 at 2 s) and is pushed in, not out. Measured in this
     # pool: balls of 1300 and 1600 kg/m^3 stay on the layer too (1.6 r and 1.3 r above it), 2000 squeezes through;
     # under 12 layers of water instead of 8, 1150 is still 3.6 r up at 2 s; 8 iterations, 8 substeps, no warm start, no
-    # s_corr, or the ball shifted by half a site change nothing (2.8-3.0 r)
+    # s_corr, or the ball shifted by half a site change nothing (2.8-3.0 r). benchmarks/boba_film.py (2.86 r at 2 s):
+    # each particle of that layer sits in a hollow of the ball's flat 3 x 3 bottom at about rest density (998-1002;
+    # half have lambda = 0), a third of the pressure of the layer beside (m lambda -4.9e-9 against -1.6e-8); the
+    # ball pushes it down and outward, the layer beside pushes it inward as hard, the clamp takes the downward part.
+    # Also tried without effect (2.7-2.9 r): the clamp's push counted as the layer's density (per iteration or summed
+    # over the substep) or as its lambda (seethes), the fluid's pressure mirrored onto the ball in fluid-ball pairs
+    # (Akinci et al. 2012; the ball then rests higher, 4.4 r), the pair gradient along the ball's surface normal
+    # (7.5 r), C clamped on the substep's sum of lambda instead of each iteration's, no XSPH or s_corr between ball
+    # and water, warm start 0.9; C unclamped beside the ball explodes. A pearl that arrives fast squeezes most of
+    # the layer out (test_boba_sinks_through_deep_tea); this ball starts two layers up and settles slowly
     assert x[:, 1].min() < 3.5 * R
     assert np.abs(boba.velocities()[body]).max() < 0.05
 
@@ -90,8 +99,12 @@ def test_boba_sinks_through_deep_tea():
     # the bundled boba_tea's pearl and depth at its own radius. Without the kernel gradient correction
     # (kernels/pbf.py correct_gradient) the tea's lattice carries a shear stress proportional to its pressure,
     # and the pearl stops in mid-depth: 19 r above the floor at 3 s here (in the bundled scene's cup, 14-21 r at 4 s;
-    # likewise at r = 2.4 and 4 mm, with XSPH, vorticity or s_corr off, or with 8 iterations or 8 substeps). With
-    # it, 2.95 r at 3 s: on the floor layer of tea (test_styrofoam_floats_high_and_boba_rests_on_the_floor)
+    # likewise at r = 2.4 and 4 mm, with XSPH, vorticity or s_corr off, or with 8 iterations or 8 substeps).
+    # With it, the pearl sank, but slowly, held back by the artificial pressure s_corr: 12.7 r above the floor at 1 s,
+    # falling at 1.6-2.5 cm/s from 0.75 s on, and 3.0 r at 3 s. Milk tea and boba have no s_corr now
+    # (pbf_warp/materials.py): it falls at 0.26 / 0.14 m/s at 0.25 / 0.5 s (Newton drag in a water-thin tea: ~0.3 m/s
+    # unbounded, some 0.2 m/s in this tube) and reaches the floor at 0.75 s: 1.79 r at 1 s, 1.71 r at 3 s, on the
+    # floor but for part of the layer of tea under it (test_styrofoam_floats_high_and_boba_rests_on_the_floor)
     r, n, depth = 0.003, 12, 22
     s = 2 * r
     raw = {
@@ -103,11 +116,16 @@ def test_boba_sinks_through_deep_tea():
         "rigid": [{"material": "boba", "shape": "sphere", "center": [n * s / 2, (depth + 4.67) * s, n * s / 2],
                    "radius": 2.5 * s}],
     }
-    sim = _settle(scene_from_dict(raw, "deep_tea"), 180)  # 3 s
+    sim = _settle(scene_from_dict(raw, "deep_tea"), 60)  # 1 s
     body = sim.body_ids() >= 0
+    at_1s = sim.positions()[body, 1].min()
+    for _ in range(120):  # 3 s
+        sim.step()
     low = sim.positions()[body, 1].min()
-    print(f"boba in deep tea: lowest particle {low / r:.2f} r above the floor at 3 s (the surface is at {2 * depth} r)")
-    assert low < 4.5 * r
+    print(f"boba in deep tea: lowest particle {at_1s / r:.2f} r above the floor at 1 s, {low / r:.2f} r at 3 s "
+          f"(the surface is at {2 * depth} r)")
+    assert at_1s < 5.0 * r  # through the 44 r of tea within 1 s: falling at 0.1 m/s or more
+    assert low < 2.5 * r
 
 
 def _pair_distances(x):
