@@ -101,7 +101,8 @@ def test_export_from_cuda_writes_each_frame_as_handed_over(tmp_path, monkeypatch
             # synchronises the host between the frames
             snaps[sim.frame] = {k: wp.clone(a) for k, a in sim.export_arrays().items()}
             assert usd.pinned == (pinned == "1")
-    pts = UsdGeom.Points(Usd.Stage.Open(str(path)).GetPrimAtPath("/World/Fluid"))
+    stage = Usd.Stage.Open(str(path))
+    pts = UsdGeom.Points(stage.GetPrimAtPath("/World/Fluid"))
     rho = pts.GetPrim().GetAttribute("primvars:density")
     assert sorted(snaps) == [int(t) for t in pts.GetPointsAttr().GetTimeSamples()]
     for k, s in snaps.items():
