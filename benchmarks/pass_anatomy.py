@@ -13,7 +13,24 @@ slot-ordered data, it times (CUDA: events around 20 launches each, round-robin, 
   lambda    the solver's compute_lambda (density, spiky gradients, the boundary term, lambda)
   lambda[several]  the same pass compiled for several materials (kernels/pbf.py neighbor_passes(True)), on this
             one-material block: what the mass terms cost
-  delta     the solver's compute_delta_and_collide (the scorr pass of an iteration, grad phi from lambda's)
+  delta     the solver's compute_delta_and_collide (the scorr pass of an iteration, grad phi from lambda's; on the
+            CPU each pair's gradient factor from lambda's too)
+  lambda[no factors], delta[no factors]  (CPU) the same two passes as CUDA compiles them: delta p takes a square
+            root and a division per pair instead of reading lambda's factor
+
+With --variants, also the same loops with other memory access, and (CUDA) the solver's kernels built with other
+options:
+
+  gradient[while]     `gradient` with the solver's while loop (kernels/pbf.py NEIGHBOR_LOOP), the reference for:
+  gradient[vec4]      positions stored as vec4 (one 16-byte load a neighbour instead of three 4-byte ones)
+  gradient[prefetch]  the next neighbour's index read before this one's arithmetic
+  delta[separate], delta[vec4]  delta p for one material reading x*_j and lambda_j from two arrays / one vec4
+  NAME[fast], NAME[regN], NAME[fast+regN], NAME[fast+regN+lean]  (CUDA) lambda, delta p and lambda[several] with
+            fast math, at most N registers a thread, and Warp's lean launches (no grid-stride loop)
+  NAME[-ffast-math], NAME[-O3]  (CPU) the same with those CPU compiler options
+
+On an H100 at 1M particles the vec4 and prefetch variants were within 4 % of their references (gradient 0.145 ms,
+vec4 0.151, prefetch 0.140; delta 0.248 / 0.244): the passes do not wait on the number of loads.
 
 The differences tell the cost of the index stream, of the gathers, and of the arithmetic.
 """
@@ -26,7 +43,7 @@ import warp as wp
 import pbf_warp as pbf
 from pbf_warp.bench import parse_sizes, standard_scene
 from pbf_warp.kernels import pbf as K
-from pbf_warp.kernels.boundary import Boundary, boundary_density
+from pbf_warp.kernels.boundary import Boundary, boundary_density, project_collisions
 from pbf_warp.kernels.sph import poly6, spiky_grad
 
 
@@ -82,6 +99,157 @@ def loop_gradient(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), c: K.SolverConsta
 
 
 @wp.kernel
+def loop_gradient_while(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), c: K.SolverConstants, offset: int,
+                        out: wp.array(dtype=float)):
+    """loop_gradient with the solver's while loop (kernels/pbf.py NEIGHBOR_LOOP): the reference for the next two."""
+    i = wp.tid() + offset
+    xi = x[i]
+    rho = float(0.0)
+    grad_i = wp.vec3(0.0)
+    sum_grad2 = float(0.0)
+    count_i = K.neighbor_count(nb, i)
+    k = int(0)
+    while k < count_i:
+        j = nb.index[i, k]
+        k += 1
+        d = xi - x[j]
+        r2 = wp.dot(d, d)
+        if r2 < c.h2:
+            rho += poly6(r2, c.h2, c.poly6_coef)
+            g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
+            grad_i += g
+            sum_grad2 += wp.dot(g, g)
+    out[i] = rho / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
+
+
+@wp.kernel
+def loop_gradient_vec4(nb: K.Neighbors, x4: wp.array(dtype=wp.vec4), c: K.SolverConstants, offset: int,
+                       out: wp.array(dtype=float)):
+    """loop_gradient_while on positions stored as vec4 (one 16-byte load a neighbour instead of three 4-byte ones)."""
+    i = wp.tid() + offset
+    xi4 = x4[i]
+    xi = wp.vec3(xi4[0], xi4[1], xi4[2])
+    rho = float(0.0)
+    grad_i = wp.vec3(0.0)
+    sum_grad2 = float(0.0)
+    count_i = K.neighbor_count(nb, i)
+    k = int(0)
+    while k < count_i:
+        j = nb.index[i, k]
+        k += 1
+        xj4 = x4[j]
+        d = xi - wp.vec3(xj4[0], xj4[1], xj4[2])
+        r2 = wp.dot(d, d)
+        if r2 < c.h2:
+            rho += poly6(r2, c.h2, c.poly6_coef)
+            g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
+            grad_i += g
+            sum_grad2 += wp.dot(g, g)
+    out[i] = rho / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
+
+
+@wp.kernel
+def loop_gradient_prefetch(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), c: K.SolverConstants, offset: int,
+                           out: wp.array(dtype=float)):
+    """loop_gradient_while with the next neighbour's index read before this one's arithmetic (software pipelining)."""
+    i = wp.tid() + offset
+    xi = x[i]
+    rho = float(0.0)
+    grad_i = wp.vec3(0.0)
+    sum_grad2 = float(0.0)
+    count_i = K.neighbor_count(nb, i)
+    j_next = int(0)
+    if count_i > 0:
+        j_next = nb.index[i, 0]
+    k = int(0)
+    while k < count_i:
+        j = j_next
+        k += 1
+        if k < count_i:
+            j_next = nb.index[i, k]
+        d = xi - x[j]
+        r2 = wp.dot(d, d)
+        if r2 < c.h2:
+            rho += poly6(r2, c.h2, c.poly6_coef)
+            g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
+            grad_i += g
+            sum_grad2 += wp.dot(g, g)
+    out[i] = rho / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
+
+
+@wp.func
+def _delta_one_material(nb: K.Neighbors, i: int, xi: wp.vec3, lam_i: float, x4: wp.array(dtype=wp.vec4),
+                        x: wp.array(dtype=wp.vec3), lam: wp.array(dtype=float), packed: int, p: K.Particles,
+                        c: K.SolverConstants):
+    """The one-material pressure pair sum of compute_delta_and_collide, reading x*_j and lambda_j from one vec4
+    (packed = 1) or from two arrays (packed = 0)."""
+    mat_i = p.material[i]
+    k_i = p.scorr_k[mat_i]
+    n_i = p.scorr_n[mat_i]
+    inv_wq_i = p.scorr_inv_wq[mat_i]
+    rest_i = p.scorr_rest[mat_i]
+    contact = 2.0 * c.radius
+    dp = wp.vec3(0.0)
+    count_i = K.neighbor_count(nb, i)
+    k = int(0)
+    while k < count_i:
+        j = nb.index[i, k]
+        k += 1
+        xj = wp.vec3(0.0)
+        lam_j = float(0.0)
+        if packed != 0:
+            xj4 = x4[j]
+            xj = wp.vec3(xj4[0], xj4[1], xj4[2])
+            lam_j = xj4[3]
+        else:
+            xj = x[j]
+            lam_j = lam[j]
+        d = xi - xj
+        r2 = wp.dot(d, d)
+        if r2 < c.h2:
+            s_corr = float(0.0)
+            if r2 < contact * contact:
+                w = poly6(r2, c.h2, c.poly6_coef)
+                s_corr = -k_i * wp.max(K.scorr_power(w * inv_wq_i, n_i) - rest_i, 0.0)
+            g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
+            dp += g * (lam_i + lam_j + s_corr)
+    return dp * (p.mass[i] / p.rest_density[mat_i])
+
+
+@wp.kernel
+def delta_separate(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3),
+                   lam: wp.array(dtype=float), x4: wp.array(dtype=wp.vec4), wall_grad: wp.array(dtype=wp.vec3),
+                   p: K.Particles, boundary: Boundary, c: K.SolverConstants, offset: int,
+                   x_out: wp.array(dtype=wp.vec3)):
+    """compute_delta_and_collide for one material, grad phi from lambda's pass: the reference for delta_vec4."""
+    i = wp.tid() + offset
+    xi = x_pred[i]
+    lam_i = lam[i]
+    dp = _delta_one_material(nb, i, xi, lam_i, x4, x_pred, lam, 0, p, c) + wall_grad[i] * lam_i
+    x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
+
+
+@wp.kernel
+def delta_vec4(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3),
+               lam: wp.array(dtype=float), x4: wp.array(dtype=wp.vec4), wall_grad: wp.array(dtype=wp.vec3),
+               p: K.Particles, boundary: Boundary, c: K.SolverConstants, offset: int,
+               x_out: wp.array(dtype=wp.vec3)):
+    """delta_separate reading (x*_j, lambda_j) as one vec4 a neighbour."""
+    i = wp.tid() + offset
+    xl = x4[i]
+    xi = wp.vec3(xl[0], xl[1], xl[2])
+    lam_i = xl[3]
+    dp = _delta_one_material(nb, i, xi, lam_i, x4, x_pred, lam, 1, p, c) + wall_grad[i] * lam_i
+    x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
+
+
+@wp.kernel
+def pack_vec4(x: wp.array(dtype=wp.vec3), w: wp.array(dtype=float), offset: int, out: wp.array(dtype=wp.vec4)):
+    i = wp.tid() + offset
+    out[i] = wp.vec4(x[i][0], x[i][1], x[i][2], w[i])
+
+
+@wp.kernel
 def boundary_only(x: wp.array(dtype=wp.vec3), boundary: Boundary, c: K.SolverConstants, offset: int,
                   out: wp.array(dtype=float)):
     i = wp.tid() + offset
@@ -114,6 +282,9 @@ def main():
     out = wp.zeros(n, dtype=float, device=dev)
     wall = wp.zeros(n, dtype=wp.vec3, device=dev)  # lambda's grad phi for delta p (the solver's aliases x_grid)
     c = s.constants
+    x4 = wp.zeros(n, dtype=wp.vec4, device=dev)  # (x*, lambda) packed, for the vec4 variants
+    wp.launch(pack_vec4, n, [s.x_pred, s.lam, 0], [x4], device=dev)
+    several = K.SEVERAL_MATERIALS if dev.is_cuda else K.SEVERAL_MATERIALS_CPU
     passes = {
         "count": (loop_count, [s.neighbors], [out]),
         "gather": (loop_gather, [s.neighbors, s.x_pred], [out]),
@@ -122,11 +293,22 @@ def main():
         "boundary": (boundary_only, [s.x_pred, m.boundary, c], [out]),
         "lambda": (s.passes.compute_lambda, [s.neighbors, s.x_pred, s.particles, m.boundary, c, 0],
                    [s.density_solve, s.lam, s.lam_acc_s, wall]),
-        "lambda[several]": (K.SEVERAL_MATERIALS.compute_lambda, [s.neighbors, s.x_pred, s.particles, m.boundary, c, 0],
+        "lambda[several]": (several.compute_lambda, [s.neighbors, s.x_pred, s.particles, m.boundary, c, 0],
                             [s.density_solve, s.lam, s.lam_acc_s, wall]),
         "delta": (s.passes.compute_delta_and_collide, [s.neighbors, s.x_start, s.x_pred, s.lam, wall, s.particles,
-                                                m.boundary, c, 1.0, 1], [s.x_iter]),
+                                                       m.boundary, c, 1.0, 1], [s.x_iter]),
     }
+    if not dev.is_cuda:  # the CPU's passes keep lambda's pair factors for delta p; these two do not
+        passes["lambda[no factors]"] = (K.ONE_MATERIAL.compute_lambda, *passes["lambda"][1:])
+        passes["delta[no factors]"] = (K.ONE_MATERIAL.compute_delta_and_collide, *passes["delta"][1:])
+    if args.variants:
+        # the same loops with other memory access: positions as vec4, the next index read ahead, (x*, lambda) as vec4
+        passes["gradient[while]"] = (loop_gradient_while, [s.neighbors, s.x_pred, c], [out])
+        passes["gradient[vec4]"] = (loop_gradient_vec4, [s.neighbors, x4, c], [out])
+        passes["gradient[prefetch]"] = (loop_gradient_prefetch, [s.neighbors, s.x_pred, c], [out])
+        delta_in = [s.neighbors, s.x_start, s.x_pred, s.lam, x4, wall, s.particles, m.boundary, c]
+        passes["delta[separate]"] = (delta_separate, delta_in, [s.x_iter])
+        passes["delta[vec4]"] = (delta_vec4, delta_in, [s.x_iter])
     if args.variants and not dev.is_cuda:
         flags = wp.config.cpu_compiler_flags
         for tag, opts in (("-ffast-math", {"cpu_compiler_flags": flags + " -ffast-math"}),
@@ -140,7 +322,14 @@ def main():
         for tag, opts in (("fast", {"module_options": {"fast_math": True}}), ("reg64", {"cuda_max_registers": 64}),
                           ("fast+reg64", {"module_options": {"fast_math": True}, "cuda_max_registers": 64}),
                           ("fast+reg56", {"module_options": {"fast_math": True}, "cuda_max_registers": 56}),
-                          ("fast+reg48", {"module_options": {"fast_math": True}, "cuda_max_registers": 48})):
+                          ("fast+reg48", {"module_options": {"fast_math": True}, "cuda_max_registers": 48}),
+                          ("fast+reg40", {"module_options": {"fast_math": True}, "cuda_max_registers": 40}),
+                          ("fast+reg32+lean", {"module_options": {"fast_math": True}, "cuda_max_registers": 32,
+                                               "grid_stride": False}),
+                          ("fast+reg48+lean", {"module_options": {"fast_math": True}, "cuda_max_registers": 48,
+                                               "grid_stride": False}),
+                          ("fast+reg40+lean", {"module_options": {"fast_math": True}, "cuda_max_registers": 40,
+                                               "grid_stride": False})):
             for name in ("lambda", "delta", "lambda[several]"):
                 kernel, inputs, outputs = passes[name]
                 variant = wp.kernel(kernel.func, module="unique", enable_backward=False, **opts)

@@ -36,18 +36,24 @@ import warp as wp
 
 from .boundary import Boundary, boundary_density, boundary_moment, boundary_velocity, project_collisions
 from .grid import CellGrid, cell_axis, cell_coord_of, cell_gap, cell_index, cell_slots
-from .sph import cohesion_spline, poly6, spiky_grad
+from .sph import cohesion_spline, poly6, spiky_factor, spiky_grad
 
 # Compilation. On CUDA the module is built with fast math (approximate division and square root, denormals flushed
-# to zero: float32 physics loses nothing it needs) and the neighbour passes with at most 48 registers a thread,
-# which lets 62.5 % of an SM's threads run at once (uncapped they used 78-80 registers, 37.5 %): fast math and a
-# 64-register cap cut the lambda and delta p passes by 29-32 % on an H200 at 1M particles, and 48 instead of 64
-# registers a further 7 / 12 % on an H100 (lambda 0.191 against 0.207 ms, delta p 0.220 against 0.249; the whole
-# substep 3.58 against 3.90 ms; benchmarks/pass_anatomy.py --variants). Neither changes the CPU build. Nothing here
-# is differentiated, so no backward code is generated.
-MODULE_OPTIONS = {"fast_math": True, "enable_backward": False}
+# to zero: float32 physics loses nothing it needs), with Warp's lean launches (default_grid_stride False: one thread
+# an index and an early return instead of a grid-stride loop, which frees the loop's 64-bit counter), and the
+# neighbour passes with a register cap: 32 a thread for one material's lambda and delta p, 40 for the rest
+# (uncapped they used 78-80, 37.5 % occupancy). On an H100 at 1M particles (benchmarks/pass_anatomy.py --variants,
+# `pbf-warp bench --device cuda`, all in one session): fast math and a 64-register cap had cut lambda and delta p by
+# 29-32 %; 48 registers instead of 64 took the substep from 3.90 to 3.58 ms; lean launches 3.58 -> 3.39, 40
+# registers 3.41, both 3.20; 32 registers for all four passes 3.16 (lambda and delta p faster, confinement 0.31 ->
+# 0.43 ms: it spills), so 32 for the two solve passes and 40 for the velocity passes: 2.98 ms (4M: 12.00 against
+# 14.64). The several-material solve passes keep 40 (at 32 or 48 the materials frame was slower: 18.1 / 18.5 ms
+# against 17.7). A cap on the list build was slower at 4M (40: 3.91 ms, 32: 4.34, uncapped 3.75). None of this
+# changes the CPU build. Nothing here is differentiated, so no backward code is generated.
+MODULE_OPTIONS = {"fast_math": True, "enable_backward": False, "default_grid_stride": False}
 wp.set_module_options(MODULE_OPTIONS)
-NEIGHBOR_PASS_REGISTERS = 48
+SOLVE_PASS_REGISTERS = {False: 32, True: 40}  # compute_lambda, compute_delta_and_collide; by multiphase
+VELOCITY_PASS_REGISTERS = 40  # compute_vorticity, apply_confinement_and_xsph
 # NEIGHBOR_LOOP: the loops over a neighbour list, and over a slot range in build_neighbors, are while loops whose
 # counter steps right after the index is read, not `for k in range(n)`: Warp's C++ range iterator costs the CPU
 # build a sixth of every neighbour pass (benchmarks/pass_anatomy.py, 64k, one thread: lambda 15.7 -> 13.1 ms, delta p
@@ -104,6 +110,11 @@ class Neighbors:
 
     count: wp.array(dtype=int)
     index: wp.array2d(dtype=int)
+    # the spiky gradient factor f_ij of each entry (grad W = f_ij x_ij, [1/m^5]) as the latest lambda pass found it,
+    # for the delta p pass after it: the CPU's passes only (solve_passes' pair_factors), shape (0, 0) on CUDA.
+    # A member here rather than a kernel argument: Warp's CPU build specialises a kernel for contiguous arrays only
+    # while its arguments are one-dimensional, and without that every pass ran 5-7 % slower
+    factor: wp.array2d(dtype=float)
 
 
 @wp.func
@@ -356,16 +367,24 @@ def update_velocity(
     v_out[i] = boundary_velocity(x_pred[i], v, v_arrive, boundary, c.radius, c.contact_margin)
 
 
-def neighbor_passes(multiphase: bool):
+def neighbor_passes(multiphase: bool, pair_factors: bool = False):
     """The four passes over the neighbour lists that depend on the particles' masses: compute_lambda,
     compute_delta_and_collide, compute_vorticity and apply_confinement_and_xsph, compiled for one material
     (multiphase False: every particle has the same mass and no body, and the terms between different masses are
     left out at compile time, which saves registers and instructions in every pass) or for several (Particles'
     masses, materials and bodies read per neighbour). Returns them as a SimpleNamespace; pbf_warp.solver picks one
-    by Model.multiphase. Each kernel is a module of its own (module="unique"), built with MODULE_OPTIONS.
+    by Model.multiphase and the device. Each kernel is a module of its own (module="unique"), built with
+    MODULE_OPTIONS.
+
+    pair_factors (the CPU's): compute_lambda and compute_vorticity keep each list entry's spiky gradient factor,
+    grad W_ij = f_ij x_ij (kernels/sph.py spiky_factor), in Neighbors.factor, and the pass after each at the same
+    positions (delta p, confinement) reads f_ij instead of taking a square root and a division per pair: the same
+    numbers, bit for bit. On the CPU that takes delta p from 11.3 to 8.4 ms at 64k particles (one thread,
+    benchmarks/pass_anatomy.py). On CUDA it is left out: the factors take another 4 bytes a list entry (64 a
+    particle, over the 512-byte budget), and there the passes wait on memory latency rather than on arithmetic.
     """
 
-    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=NEIGHBOR_PASS_REGISTERS)
+    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=SOLVE_PASS_REGISTERS[multiphase])
     def compute_lambda(
         nb: Neighbors,
         x_pred: wp.array(dtype=wp.vec3),
@@ -389,7 +408,8 @@ def neighbor_passes(multiphase: bool):
 
         lam_acc sums the lambdas of the substep, warm pass included: on the first iteration (first = 1) lam still
         holds the warm-start lambda (gathered by sort_by_cell), which the sum starts from. Its neighbourhood
-        average (compute_vorticity) is what the next substep's warm start reads.
+        average (compute_vorticity) is what the next substep's warm start reads. With pair_factors, nb.factor[i, k]
+        receives f_ik of list entry k (0 beyond h), for the delta p pass.
         """
         i = wp.tid() + offset
         xi = x_pred[i]
@@ -408,7 +428,10 @@ def neighbor_passes(multiphase: bool):
             r2 = wp.dot(d, d)
             if r2 < c.h2:
                 rho += mi * poly6(r2, c.h2, c.poly6_coef)
-                g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef) * vol
+                r = wp.sqrt(r2)
+                g = spiky_grad(d, r, c.h, c.spiky_coef) * vol
+                if wp.static(pair_factors):  # the same f_ij as spiky_grad's (the compiler computes it once)
+                    nb.factor[i, k - 1] = spiky_factor(r, c.h, c.spiky_coef)
                 grad_i += g
                 g2 = wp.dot(g, g)
                 if wp.static(multiphase):  # Solenthaler & Pajarola 2008, Eq. (5); Macklin et al. 2014, Eq. (2)
@@ -416,6 +439,9 @@ def neighbor_passes(multiphase: bool):
                     if mj != mi:  # most pairs are of one mass: they skip the division
                         g2 = g2 * (mi / mj)
                 sum_grad2 += g2
+            else:
+                if wp.static(pair_factors):
+                    nb.factor[i, k - 1] = 0.0
         phi, gphi = boundary_density(xi, boundary, c.h)
         rho += rho0 * phi
         grad_i += gphi
@@ -430,7 +456,7 @@ def neighbor_passes(multiphase: bool):
         wall_grad[i] = gphi  # the boundary term's gradient at x*_i, which the delta p pass after this one reuses
 
 
-    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=NEIGHBOR_PASS_REGISTERS)
+    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=SOLVE_PASS_REGISTERS[multiphase])
     def compute_delta_and_collide(
         nb: Neighbors,
         x: wp.array(dtype=wp.vec3),
@@ -441,7 +467,7 @@ def neighbor_passes(multiphase: bool):
         boundary: Boundary,
         c: SolverConstants,
         scorr_scale: float,
-        wall_from_lambda: int,
+        from_lambda: int,
         offset: int,
         # outputs
         x_out: wp.array(dtype=wp.vec3),
@@ -453,9 +479,10 @@ def neighbor_passes(multiphase: bool):
         the rest lattice spacing's own value is subtracted, so a block at rest is in equilibrium while pairs closer
         than the rest spacing are still pushed apart (no clumping). The result is written to x_out (Jacobi); x, the
         position at the start of the substep, tells collisions which side a particle came from. scorr_scale is 1 in
-        the iterations and 0 in the warm pass, which applies carried pressure only. wall_from_lambda = 1 takes grad phi_i
+        the iterations and 0 in the warm pass, which applies carried pressure only. from_lambda = 1 takes grad phi_i
         from wall_grad, where the iteration's lambda pass left it (at the same x*), instead of evaluating the walls and
-        colliders again (the warm pass, which no lambda pass precedes, passes 0).
+        colliders again, and with pair_factors each pair's gradient factor from nb.factor (the warm pass, which no
+        lambda pass precedes, passes 0).
 
         Between particles of different masses the correction is mass weighted (Macklin et al. 2014, Eq. (2)):
         Delta p_i = sum_j V (lambda_i + (m_j / m_i) lambda_j + 2 m_j / (m_i + m_j) s_corr) grad W_ij, which keeps
@@ -504,8 +531,14 @@ def neighbor_passes(multiphase: bool):
                             s_j = -p.scorr_k[mat_j] * scorr_scale * wp.max(
                                 scorr_power(w * p.scorr_inv_wq[mat_j], p.scorr_n[mat_j]) - p.scorr_rest[mat_j], 0.0)
                             s_corr = 0.5 * (s_corr + s_j)
-                r = wp.sqrt(r2)
-                g = spiky_grad(d, r, c.h, c.spiky_coef)
+                g = wp.vec3(0.0)
+                if wp.static(pair_factors):
+                    if from_lambda != 0:  # lambda's f_ij: no square root or division
+                        g = d * nb.factor[i, k - 1]
+                    else:
+                        g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
+                else:
+                    g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
                 if wp.static(multiphase):
                     if p.corrected != 0:  # the corrected gradient (correct_gradient), symmetric in i and j
                         g = (L_i + p.grad_corr[j]) * g * 0.5
@@ -514,14 +547,16 @@ def neighbor_passes(multiphase: bool):
                         dp += g * (lam_i + lam[j] + s_corr)
                     else:  # Macklin et al. 2014, Eq. (2), relative to m_i
                         dp += g * (lam_i + lam[j] * (mj / mi) + s_corr * (2.0 * mj / (mi + mj)))
-                    if body_i >= 0 and r < contact and r > 0.0:
-                        body_j = p.body[j]
-                        if body_j >= 0 and body_j != body_i:  # contact between two bodies: keep 2r apart
-                            dp_contact += d * ((contact - r) / r * mj / (mi + mj))
+                    if body_i >= 0:
+                        r = wp.sqrt(r2)
+                        if r < contact and r > 0.0:
+                            body_j = p.body[j]
+                            if body_j >= 0 and body_j != body_i:  # contact between two bodies: keep 2r apart
+                                dp_contact += d * ((contact - r) / r * mj / (mi + mj))
                 else:
                     dp += g * (lam_i + lam[j] + s_corr)
         gphi = wp.vec3(0.0)
-        if wall_from_lambda != 0:  # the lambda pass just before this one measured it at the same x*_i
+        if from_lambda != 0:  # the lambda pass just before this one measured it at the same x*_i
             gphi = wall_grad[i]
         else:
             phi, gphi_here = boundary_density(xi, boundary, c.h)
@@ -530,7 +565,7 @@ def neighbor_passes(multiphase: bool):
         x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
 
 
-    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=NEIGHBOR_PASS_REGISTERS)
+    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=VELOCITY_PASS_REGISTERS)
     def compute_vorticity(
         nb: Neighbors,
         x_pred: wp.array(dtype=wp.vec3),
@@ -592,8 +627,14 @@ def neighbor_passes(multiphase: bool):
                 else:
                     num += wij * lam_acc[j]
                 den += wij
-                g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
+                r = wp.sqrt(r2)
+                g = spiky_grad(d, r, c.h, c.spiky_coef)
+                if wp.static(pair_factors):  # for the confinement pass (the compiler computes f_ij once)
+                    nb.factor[i, k - 1] = spiky_factor(r, c.h, c.spiky_coef)
                 w += wp.cross(vi - v[j], g) * (mj / density_solve[j])
+            else:
+                if wp.static(pair_factors):
+                    nb.factor[i, k - 1] = 0.0
         phi, gphi = boundary_density(xi, boundary, c.h)
         rho_i = rho + p.rest_density[p.material[i]] * phi
         omega[i] = w
@@ -602,7 +643,7 @@ def neighbor_passes(multiphase: bool):
         omega_vol[i] = wp.vec3(wp.length(w), mi / rho_i, 0.0)
 
 
-    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=NEIGHBOR_PASS_REGISTERS)
+    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=VELOCITY_PASS_REGISTERS)
     def apply_confinement_and_xsph(
         nb: Neighbors,
         x_pred: wp.array(dtype=wp.vec3),
@@ -624,6 +665,8 @@ def neighbor_passes(multiphase: bool):
         * XSPH viscosity (Eq. (17)): c sum_j V_j (v_j - v_i) W_ij, c the material's coefficient [-];
         * cohesion (Akinci et al. 2013, Eq. (1)): -dt kappa sum_j V_j C(|x_ij|) x_ij / |x_ij| over neighbours of the
           same material, kappa the material's coefficient [m/s^2].
+
+        With pair_factors, grad W_ij is the vorticity pass's f_ij x_ij (nb.factor), so this pass must follow it.
 
         The paper applies XSPH after confinement; taking both from the same v differs by c dt sum V (f_j - f_i) W,
         second order in dt, and saves a pass. Between two materials the pair's XSPH coefficient is the mean of their
@@ -652,21 +695,27 @@ def neighbor_passes(multiphase: bool):
             d = xi - x_pred[j]
             r2 = wp.dot(d, d)
             if r2 < c.h2:
-                r = wp.sqrt(r2)
                 mj = mi
                 if wp.static(multiphase):
                     mj = p.mass[j]
                 wv = omega_vol[j]  # |omega_j| and V_j = m_j / rho_j (compute_vorticity)
                 vol = wv[1]
-                eta += spiky_grad(d, r, c.h, c.spiky_coef) * ((wv[0] - wi_len) * vol)
+                g = wp.vec3(0.0)
+                if wp.static(pair_factors):  # the vorticity pass's f_ij, at these positions
+                    g = d * nb.factor[i, k - 1]
+                else:
+                    g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
+                eta += g * ((wv[0] - wi_len) * vol)
                 vol_w = poly6(r2, c.h2, c.poly6_coef) * vol
                 same = True
                 if wp.static(multiphase):
                     same = p.material[j] == mat_i
                 if same:
                     dv += (v[j] - vi) * vol_w
-                    if kappa > 0.0 and r > 0.0:
-                        acc -= d * (kappa * vol * cohesion_spline(r, c.h, c.cohesion_coef) / r)
+                    if kappa > 0.0:
+                        r = wp.sqrt(r2)
+                        if r > 0.0:
+                            acc -= d * (kappa * vol * cohesion_spline(r, c.h, c.cohesion_coef) / r)
                 else:
                     c_ij = 0.5 * (c_i + p.viscosity[p.material[j]]) * (2.0 * mj / (mi + mj))
                     dv_pair += (v[j] - vi) * (vol_w * c_ij)
@@ -688,6 +737,9 @@ def neighbor_passes(multiphase: bool):
 
 ONE_MATERIAL = neighbor_passes(False)
 SEVERAL_MATERIALS = neighbor_passes(True)
+# the CPU's: lambda and vorticity keep each pair's gradient factor for the pass after them
+ONE_MATERIAL_CPU = neighbor_passes(False, pair_factors=True)
+SEVERAL_MATERIALS_CPU = neighbor_passes(True, pair_factors=True)
 
 
 @wp.kernel

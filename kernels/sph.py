@@ -24,6 +24,16 @@ def poly6(r2: float, h2: float, coef: float):
 
 
 @wp.func
+def spiky_factor(r: float, h: float, coef: float):
+    """The spiky kernel's gradient divided by d (Müller 2003, Eq. 21): f(r) = -45 / (pi h^6) (h - r)^2 / r for
+    0 < r < h, else 0, so that grad W(d) = f(|d|) d. r [m], coef = -45 / (pi h^6) [1/m^6]. Returns [1/m^5]."""
+    if r >= h or r <= 0.0:
+        return 0.0
+    q = h - r
+    return coef * q * q / r
+
+
+@wp.func
 def spiky_grad(d: wp.vec3, r: float, h: float, coef: float):
     """Gradient of the spiky kernel with respect to the first point (Müller 2003, Eq. 21).
 
@@ -33,7 +43,7 @@ def spiky_grad(d: wp.vec3, r: float, h: float, coef: float):
     if r >= h or r <= 0.0:
         return wp.vec3(0.0)
     q = h - r
-    return d * (coef * q * q / r)
+    return d * (coef * q * q / r)  # d * spiky_factor(r, h, coef), written out: as a call the CPU build was slower
 
 
 @wp.func

@@ -35,9 +35,10 @@ def neighbor_bytes(max_neighbors: int) -> int:
 
 
 def bytes_per_particle(max_neighbors: int, device) -> int:
-    """Bytes per particle on the device (on the CPU the Model's host copies are added)."""
+    """Bytes per particle on the device (on the CPU the Model's host copies and the lambda pass's pair factors,
+    Neighbors.factor, are added)."""
     n = STATE_BYTES + MODEL_BYTES + SOLVER_BYTES + HASH_GRID_BYTES + neighbor_bytes(max_neighbors)
-    return n + (0 if device.is_cuda else HOST_MODEL_BYTES)
+    return n + (0 if device.is_cuda else HOST_MODEL_BYTES + _FLOAT * max_neighbors)
 
 
 def fixed_bytes(scene: Scene) -> int:

@@ -97,8 +97,12 @@ class SolverPBF:
         # model.particle_count may be lowered below the capacity allocated here: every launch and the hash grid then
         # take only the first particle_count particles.
         self.hooks = None
-        # the neighbour passes compiled for one material or for several (kernels/pbf.py neighbor_passes)
-        self.passes = pbf.SEVERAL_MATERIALS if model.multiphase else pbf.ONE_MATERIAL
+        # the neighbour passes compiled for one material or for several, and on the CPU with lambda's pair factors
+        # kept for delta p (kernels/pbf.py neighbor_passes)
+        if d.is_cuda:
+            self.passes = pbf.SEVERAL_MATERIALS if model.multiphase else pbf.ONE_MATERIAL
+        else:
+            self.passes = pbf.SEVERAL_MATERIALS_CPU if model.multiphase else pbf.ONE_MATERIAL_CPU
         wp.load_module(pbf, device=d)  # compile before any threaded launch
         wp.load_module(cell_grid, device=d)
         for kernel in vars(self.passes).values():
@@ -159,6 +163,8 @@ class SolverPBF:
             nb.index = wp.zeros((max_neighbors, n), dtype=int, device=d).transpose()
         else:  # one particle's list contiguous, for the CPU's caches
             nb.index = wp.zeros((n, max_neighbors), dtype=int, device=d)
+        # each entry's spiky gradient factor from the lambda pass, for the delta p pass after it: the CPU's passes
+        nb.factor = wp.zeros((0, 0) if d.is_cuda else nb.index.shape, dtype=float, device=d)
         self.neighbors = nb
 
         # Chebyshev weights omega_k (Wang 2015, Eq. (12)) for the spectral radius estimate rho of the Jacobi
@@ -236,8 +242,8 @@ class SolverPBF:
         if self.warm_start <= 0.0:
             return
         self.launch(self.passes.compute_delta_and_collide, n,
-                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.wall_grad, ps, self.model.boundary, c,
-                     0.0, 0], [self.x_iter])
+                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.wall_grad, ps,
+                     self.model.boundary, c, 0.0, 0], [self.x_iter])
         self.x_pred, self.x_iter = self.x_iter, self.x_pred
         if self.hooks is not None:
             self.hooks.after_delta(self)
@@ -251,8 +257,8 @@ class SolverPBF:
     def _delta(self, it: int):
         m, c, n = self.model, self.constants, self.model.particle_count
         self.launch(self.passes.compute_delta_and_collide, n,
-                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.wall_grad, self.particles, m.boundary,
-                     c, 1.0, 1], [self.x_iter])
+                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.wall_grad,
+                     self.particles, m.boundary, c, 1.0, 1], [self.x_iter])
         if not self.chebyshev:
             self.x_pred, self.x_iter = self.x_iter, self.x_pred
         elif it == 0:  # x_k becomes x_{k-1}, the Jacobi iterate becomes x_k
