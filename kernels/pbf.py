@@ -113,7 +113,7 @@ class Neighbors:
     # the spiky gradient factor f_ij of each entry (grad W = f_ij x_ij, [1/m^5]) as the latest lambda pass found it,
     # for the delta p pass after it: the CPU's passes only (solve_passes' pair_factors), shape (0, 0) on CUDA.
     # A member here rather than a kernel argument: Warp's CPU build specialises a kernel for contiguous arrays only
-    # while its arguments are one-dimensional, and without that every pass ran 5-7 % slower
+    # while its arguments are one-dimensional, and without that lambda and delta p ran 7-10 % slower on the CPU
     factor: wp.array2d(dtype=float)
 
 
@@ -744,7 +744,7 @@ SEVERAL_MATERIALS_CPU = neighbor_passes(True, pair_factors=True)
 
 @wp.kernel
 def commit(
-    point_id: wp.array(dtype=int),
+    slot_of: wp.array(dtype=int),
     x_pred: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     lam_avg_s: wp.array(dtype=float),
@@ -756,11 +756,11 @@ def commit(
     lam_acc: wp.array(dtype=float),
     density: wp.array(dtype=float),
 ):
-    """Algorithm 1, line 23: x <- x*, with the final velocity; scattered from slot order back to particle order,
-    with the neighbourhood average of the summed lambda (compute_vorticity; the next substep's warm start reads
-    it) and the density."""
-    s = wp.tid() + offset
-    i = point_id[s]
+    """Algorithm 1, line 23: x <- x*, with the final velocity; from slot order back to particle order, with the
+    neighbourhood average of the summed lambda (compute_vorticity; the next substep's warm start reads it) and the
+    density. A thread per particle gathers from its slot (slot_of, sort_by_cell), so the writes are consecutive."""
+    i = wp.tid() + offset
+    s = slot_of[i]
     x_out[i] = x_pred[s]
     v_out[i] = v[s]
     lam_acc[i] = lam_avg_s[s]

@@ -306,7 +306,7 @@ class SolverPBF:
 
     def _commit(self, state_out: State):
         self.launch(pbf.commit, self.model.particle_count,
-                    [self.cells.point_id, self.x_pred, self.v_b, self.lam, self.density_s],
+                    [self.slot_of, self.x_pred, self.v_b, self.lam, self.density_s],
                     [state_out.particle_x, state_out.particle_v, self.lam_acc, self.density])
 
     def keep_confined_velocity(self):
