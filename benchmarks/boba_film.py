@@ -5,7 +5,9 @@ layer under the ball its density, its pressure-like P = m lambda, and the radial
 vertical parts of the pressure pair terms on it, summed by what the neighbour is: the ball, the layer under the
 ball, the floor layer beside it, or the water above. The pair terms are re-evaluated here in numpy as
 (P_i + P_j) grad W_ij with the plain spiky gradient (no gradient correction, no s_corr), in arbitrary units: a
-diagnostic of directions and balances, not the solver's exact delta p.
+diagnostic of directions and balances, not the solver's exact delta p. It found the layer in the hollows of the
+ball's flat bottom facet; since spheres are sampled on a tilted lattice (pbf_warp.model SPHERE_LATTICE_UP) the ball
+reaches the floor and little of that layer is left under it (benchmarks/sphere_tilt.py compares the two).
 
     PYTHONPATH=. PBF_WARP_CPU_THREADS=1 python benchmarks/boba_film.py [frames=120] [density=1150]
 """

@@ -38,6 +38,29 @@ def lattice_counts(lower, upper, spacing: float) -> list[int]:
     return [int(math.floor((hi - lo) / spacing + 1e-6)) for lo, hi in zip(lower, upper)]
 
 
+# A rigid sphere's particles lie on the rest lattice tilted so that this lattice direction points up (+y), the
+# direction farthest from the normals of the lattice's planes of low index ((100), (110), (111), (210), (211): at
+# least 17.6 degrees from each). On the untilted lattice a sphere rests on a flat facet of 3 x 3 particles parallel
+# to the floor, and the fluid's floor layer, on the same lattice, sits in that facet's hollows and is never pushed
+# out: a boba pearl of 1150 kg/m^3 stayed 2.75-2.90 r above the floor from 1 s to 4 s (tests/test_rigid.py's pool,
+# benchmarks/sphere_tilt.py up=0,1,0; a 45 degree turn about y alone, which keeps the facet flat, 2.8 r). Tilted, it
+# reaches the floor and stays: 1.55-1.62 r from 1.5 s to 4 s (other tilts tried 1.53-1.68 r), the water squeezed out
+# from under it as from under a real sphere.
+SPHERE_LATTICE_UP = (0.22, 0.21, 0.953)
+
+
+def sphere_lattice_rotation() -> np.ndarray:
+    """The rotation [3 x 3] that takes SPHERE_LATTICE_UP to +y (Rodrigues' formula)."""
+    u = np.array(SPHERE_LATTICE_UP, np.float64)
+    u /= np.linalg.norm(u)
+    e = np.array([0.0, 1.0, 0.0])
+    k = np.cross(u, e)
+    sin, cos = np.linalg.norm(k), float(u @ e)
+    k /= sin
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + sin * kx + (1.0 - cos) * kx @ kx
+
+
 def lattice_points(lower, upper, spacing: float) -> np.ndarray:
     """Centres [m] of a cubic lattice of the given spacing [m] filling the box lower..upper, r = spacing / 2 inside."""
     counts = lattice_counts(lower, upper, spacing)
@@ -237,8 +260,10 @@ class Model:
         for k, body in enumerate(scene.rigids):
             pts = lattice_points(body.lower, body.upper, self.spacing)
             keep = np.ones(len(pts), dtype=bool)
-            if body.shape == "sphere":
-                keep &= np.linalg.norm(pts - np.array(body.center), axis=1) <= body.radius
+            if body.shape == "sphere":  # the ball of lattice points, tilted about its centre (SPHERE_LATTICE_UP)
+                centre = np.array(body.center)
+                keep &= np.linalg.norm(pts - centre, axis=1) <= body.radius
+                pts = (pts - centre) @ sphere_lattice_rotation().T + centre
             for col in scene.colliders:
                 keep &= ~col.contains(pts, self.particle_radius)
             pts = pts[keep].astype(np.float64)

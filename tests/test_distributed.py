@@ -353,7 +353,9 @@ def test_bodies_across_ranks_match_single_rank(distributed, references, case):
     assert straddling.sum() == (1 if ranks == 2 else 2), run["body_owners"]
     assert np.array_equal(run["body_ids"], ids) and np.array_equal(run["body_id"], np.arange(len(ids)))
     assert np.all(run["body_owned"].sum(axis=1) == len(ids)) and np.all(run["body_owned"] > 0)
-    assert run["body_grown"] > 0  # reallocated on the way (the bodies' copy survives it)
+    if ranks == 3:  # reallocated on the way (the bodies' copy survives it); with 2 ranks the held counts have not
+        # exceeded the first allocation since the spheres' lattice is tilted (pbf_warp.model SPHERE_LATTICE_UP)
+        assert run["body_grown"] > 0
     np.testing.assert_array_equal(run["body_rest_centre"], references["balls_rest_centre"])
     err = np.abs(run["body_x"] - references["balls_x"])
     control = np.abs(run["body_noghost_x"] - references["balls_x"])
@@ -361,9 +363,10 @@ def test_bodies_across_ranks_match_single_rank(distributed, references, case):
     print(f"{case}: body particles within {err.max():.2e} m of the single-rank run, the control {worst:.2e} m; "
           f"centres within {np.abs(run['body_centre'] - centre).max():.2e} m, quaternions "
           f"{np.abs(run['body_quat'] - quat).max():.2e}")
-    # [m]; r = 1 cm, h = 4 cm. Measured on the CPU after 2 frames: 1.0e-5 (2 ranks) and 2.9e-6 m (3 ranks) with the
-    # cell-grid search (3.6e-6 and 1.6e-6 with wp.HashGrid's neighbour order), the control 9.7e-4 and 3.8e-4 m:
-    # rounding, amplified by the straddling ball's rotation, stays at least 10 times below a missing goal position
+    # [m]; r = 1 cm, h = 4 cm. Measured on the CPU after 2 frames: 1.8e-7 (2 ranks) and 1.1e-6 m (3 ranks) on the
+    # tilted sphere lattice, the control 4.7e-4 and 1.2e-3 m; before it 1.0e-5 and 2.9e-6 m (the control 9.7e-4 and
+    # 3.8e-4 m): rounding, amplified by the straddling ball's rotation, stays at least 10 times below a missing goal
+    # position
     assert err.max() < 3e-5, err.max()
     assert np.abs(run["body_centre"] - centre).max() < 5e-6
     assert np.abs(run["body_quat"] - quat).max() < 2e-4  # (x, y, z, w) [-]

@@ -68,29 +68,17 @@ def test_styrofoam_floats_high_and_boba_rests_on_the_floor():
     lo, hi = x[:, 1].min() - R, x[:, 1].max() + R
     submerged = (_surface(foam, body) - lo) / (hi - lo)
     print(f"styrofoam ball: {100 * submerged:.1f} % of its height submerged")
-    assert submerged < 0.3  # 40 kg/m^3: Archimedes puts a sphere about 13 % of its height in
+    assert submerged < 0.3  # 40 kg/m^3: Archimedes puts a sphere about 13 % of its height in (13.6 % here)
 
     boba = _settle(pool(ball("boba", depth * S - 3 * S), n=n, depth=depth), 120)
     body = boba.body_ids() >= 0
     x = boba.positions()[body]
     print(f"boba ball: lowest particle {x[:, 1].min() / R:.2f} r above the floor")
-    # at the bottom, at rest: on the floor or on the last lattice layer of water above it. Known, not fixed: that
-    # layer is not squeezed out. The floor layer is held flat at y = r by the collision clamp, which carries the
-    # ball's weight without raising the layer's density, so the water under the ball reads less pressure than the
-    # floor layer beside it (m lambda 1.97e-7 against 2.33e-7 at 2 s) and is pushed in, not out. Measured in this
-    # pool: balls of 1300 and 1600 kg/m^3 stay on the layer too (1.6 r and 1.3 r above it), 2000 squeezes through;
-    # under 12 layers of water instead of 8, 1150 is still 3.6 r up at 2 s; 8 iterations, 8 substeps, no warm start, no
-    # s_corr, or the ball shifted by half a site change nothing (2.8-3.0 r). benchmarks/boba_film.py (2.86 r at 2 s):
-    # each particle of that layer sits in a hollow of the ball's flat 3 x 3 bottom at about rest density (998-1002;
-    # half have lambda = 0), a third of the pressure of the layer beside (m lambda -4.9e-9 against -1.6e-8); the
-    # ball pushes it down and outward, the layer beside pushes it inward as hard, the clamp takes the downward part.
-    # Also tried without effect (2.7-2.9 r): the clamp's push counted as the layer's density (per iteration or summed
-    # over the substep) or as its lambda (seethes), the fluid's pressure mirrored onto the ball in fluid-ball pairs
-    # (Akinci et al. 2012; the ball then rests higher, 4.4 r), the pair gradient along the ball's surface normal
-    # (7.5 r), C clamped on the substep's sum of lambda instead of each iteration's, no XSPH or s_corr between ball
-    # and water, warm start 0.9; C unclamped beside the ball explodes. A pearl that arrives fast squeezes most of
-    # the layer out (test_boba_sinks_through_deep_tea); this ball starts two layers up and settles slowly
-    assert x[:, 1].min() < 3.5 * R
+    # on the floor, with no layer of water under it: a full layer (held at y = r by the floor) would keep the ball's
+    # lowest particle 3 r up or more. The ball's particles lie on a tilted lattice (pbf_warp.model SPHERE_LATTICE_UP):
+    # on the fluid's own lattice it rested on a flat facet of 3 x 3 particles whose hollows held the floor layer, and
+    # stayed 2.75-2.90 r above the floor from 1 s to 4 s (1.55-1.62 r tilted, from 1.5 s; benchmarks/sphere_tilt.py)
+    assert x[:, 1].min() < 2.0 * R
     assert np.abs(boba.velocities()[body]).max() < 0.05
 
 
@@ -103,8 +91,9 @@ def test_boba_sinks_through_deep_tea():
     # With it, the pearl sank, but slowly, held back by the artificial pressure s_corr: 12.7 r above the floor at 1 s,
     # falling at 1.6-2.5 cm/s from 0.75 s on, and 3.0 r at 3 s. Milk tea and boba have no s_corr now
     # (pbf_warp/materials.py): it falls at 0.26 / 0.14 m/s at 0.25 / 0.5 s (Newton drag in a water-thin tea: ~0.3 m/s
-    # unbounded, some 0.2 m/s in this tube) and reaches the floor at 0.75 s: 1.79 r at 1 s, 1.71 r at 3 s, on the
-    # floor but for part of the layer of tea under it (test_styrofoam_floats_high_and_boba_rests_on_the_floor)
+    # unbounded, some 0.2 m/s in this tube) and reaches the floor at 0.75 s: 1.79 r at 1 s, 1.71 r at 3 s, on part
+    # of the floor layer of tea; on the tilted sphere lattice (test_styrofoam_floats_high_and_boba_rests_on_the_floor)
+    # 1.48 r at 1 s and 1.54 r at 3 s, on the floor
     r, n, depth = 0.003, 12, 22
     s = 2 * r
     raw = {
@@ -125,7 +114,7 @@ def test_boba_sinks_through_deep_tea():
     print(f"boba in deep tea: lowest particle {at_1s / r:.2f} r above the floor at 1 s, {low / r:.2f} r at 3 s "
           f"(the surface is at {2 * depth} r)")
     assert at_1s < 5.0 * r  # through the 44 r of tea within 1 s: falling at 0.1 m/s or more
-    assert low < 2.5 * r
+    assert low < 2.0 * r  # on the floor, no layer of tea under it
 
 
 def _pair_distances(x):
