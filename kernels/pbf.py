@@ -110,8 +110,9 @@ class Neighbors:
 
     count: wp.array(dtype=int)
     index: wp.array2d(dtype=int)
-    # the spiky gradient factor f_ij of each entry (grad W = f_ij x_ij, [1/m^5]) as the latest lambda pass found it,
-    # for the delta p pass after it: the CPU's passes only (solve_passes' pair_factors), shape (0, 0) on CUDA.
+    # the spiky gradient factor f_ij of each entry (grad W = f_ij x_ij, [1/m^5]) as the latest lambda or vorticity
+    # pass found it, for the delta p or confinement pass after it: the CPU's passes only (neighbor_passes'
+    # pair_factors), shape (0, 0) on CUDA.
     # A member here rather than a kernel argument: Warp's CPU build specialises a kernel for contiguous arrays only
     # while its arguments are one-dimensional, and without that lambda and delta p ran 7-10 % slower on the CPU
     factor: wp.array2d(dtype=float)
@@ -380,7 +381,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False):
     grad W_ij = f_ij x_ij (kernels/sph.py spiky_factor), in Neighbors.factor, and the pass after each at the same
     positions (delta p, confinement) reads f_ij instead of taking a square root and a division per pair: the same
     numbers, bit for bit. On the CPU that takes delta p from 11.3 to 8.4 ms at 64k particles (one thread,
-    benchmarks/pass_anatomy.py). On CUDA it is left out: the factors take another 4 bytes a list entry (64 a
+    benchmarks/pass_anatomy.py). On CUDA it is left out: the factors take another 4 bytes a list entry (256 B a
     particle, over the 512-byte budget), and there the passes wait on memory latency rather than on arithmetic.
     """
 

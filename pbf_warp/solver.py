@@ -97,8 +97,8 @@ class SolverPBF:
         # model.particle_count may be lowered below the capacity allocated here: every launch and the hash grid then
         # take only the first particle_count particles.
         self.hooks = None
-        # the neighbour passes compiled for one material or for several, and on the CPU with lambda's pair factors
-        # kept for delta p (kernels/pbf.py neighbor_passes)
+        # the neighbour passes compiled for one material or for several, and on the CPU with the pair factors that
+        # lambda and vorticity keep for delta p and confinement (kernels/pbf.py neighbor_passes)
         if d.is_cuda:
             self.passes = pbf.SEVERAL_MATERIALS if model.multiphase else pbf.ONE_MATERIAL
         else:
@@ -163,7 +163,8 @@ class SolverPBF:
             nb.index = wp.zeros((max_neighbors, n), dtype=int, device=d).transpose()
         else:  # one particle's list contiguous, for the CPU's caches
             nb.index = wp.zeros((n, max_neighbors), dtype=int, device=d)
-        # each entry's spiky gradient factor from the lambda pass, for the delta p pass after it: the CPU's passes
+        # each entry's spiky gradient factor from the lambda (vorticity) pass, for the delta p (confinement) pass after
+        # it: the CPU's passes only
         nb.factor = wp.zeros((0, 0) if d.is_cuda else nb.index.shape, dtype=float, device=d)
         self.neighbors = nb
 
