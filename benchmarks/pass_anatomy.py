@@ -98,83 +98,50 @@ def loop_gradient(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), c: K.SolverConsta
     out[i] = rho / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
 
 
-@wp.kernel
-def loop_gradient_while(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), c: K.SolverConstants, offset: int,
-                        out: wp.array(dtype=float)):
-    """loop_gradient with the solver's while loop (kernels/pbf.py NEIGHBOR_LOOP): the reference for the next two."""
-    i = wp.tid() + offset
-    xi = x[i]
-    rho = float(0.0)
-    grad_i = wp.vec3(0.0)
-    sum_grad2 = float(0.0)
-    count_i = K.neighbor_count(nb, i)
-    k = int(0)
-    while k < count_i:
-        j = nb.index[i, k]
-        k += 1
-        d = xi - x[j]
-        r2 = wp.dot(d, d)
-        if r2 < c.h2:
-            rho += poly6(r2, c.h2, c.poly6_coef)
-            g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
-            grad_i += g
-            sum_grad2 += wp.dot(g, g)
-    out[i] = rho / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
+def gradient_loop(load: str):
+    """loop_gradient with the solver's while loop (kernels/pbf.py NEIGHBOR_LOOP), x*_j read as `load` says: "vec3"
+    (the reference), "vec4" (positions stored as vec4, one 16-byte load a neighbour instead of three 4-byte ones) or
+    "prefetch" (the next neighbour's index read before this one's arithmetic, software pipelining)."""
 
+    @wp.kernel(module="unique", enable_backward=False)
+    def loop(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), x4: wp.array(dtype=wp.vec4), c: K.SolverConstants,
+             offset: int, out: wp.array(dtype=float)):
+        i = wp.tid() + offset
+        xi = x[i]
+        rho = float(0.0)
+        grad_i = wp.vec3(0.0)
+        sum_grad2 = float(0.0)
+        count_i = K.neighbor_count(nb, i)
+        j_next = int(0)
+        if wp.static(load == "prefetch"):
+            if count_i > 0:
+                j_next = nb.index[i, 0]
+        k = int(0)
+        while k < count_i:
+            j = int(0)
+            if wp.static(load == "prefetch"):
+                j = j_next
+                if k + 1 < count_i:
+                    j_next = nb.index[i, k + 1]
+            else:
+                j = nb.index[i, k]
+            k += 1
+            xj = wp.vec3(0.0)
+            if wp.static(load == "vec4"):
+                q = x4[j]
+                xj = wp.vec3(q[0], q[1], q[2])
+            else:
+                xj = x[j]
+            d = xi - xj
+            r2 = wp.dot(d, d)
+            if r2 < c.h2:
+                rho += poly6(r2, c.h2, c.poly6_coef)
+                g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
+                grad_i += g
+                sum_grad2 += wp.dot(g, g)
+        out[i] = rho / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
 
-@wp.kernel
-def loop_gradient_vec4(nb: K.Neighbors, x4: wp.array(dtype=wp.vec4), c: K.SolverConstants, offset: int,
-                       out: wp.array(dtype=float)):
-    """loop_gradient_while on positions stored as vec4 (one 16-byte load a neighbour instead of three 4-byte ones)."""
-    i = wp.tid() + offset
-    xi4 = x4[i]
-    xi = wp.vec3(xi4[0], xi4[1], xi4[2])
-    rho = float(0.0)
-    grad_i = wp.vec3(0.0)
-    sum_grad2 = float(0.0)
-    count_i = K.neighbor_count(nb, i)
-    k = int(0)
-    while k < count_i:
-        j = nb.index[i, k]
-        k += 1
-        xj4 = x4[j]
-        d = xi - wp.vec3(xj4[0], xj4[1], xj4[2])
-        r2 = wp.dot(d, d)
-        if r2 < c.h2:
-            rho += poly6(r2, c.h2, c.poly6_coef)
-            g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
-            grad_i += g
-            sum_grad2 += wp.dot(g, g)
-    out[i] = rho / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
-
-
-@wp.kernel
-def loop_gradient_prefetch(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), c: K.SolverConstants, offset: int,
-                           out: wp.array(dtype=float)):
-    """loop_gradient_while with the next neighbour's index read before this one's arithmetic (software pipelining)."""
-    i = wp.tid() + offset
-    xi = x[i]
-    rho = float(0.0)
-    grad_i = wp.vec3(0.0)
-    sum_grad2 = float(0.0)
-    count_i = K.neighbor_count(nb, i)
-    j_next = int(0)
-    if count_i > 0:
-        j_next = nb.index[i, 0]
-    k = int(0)
-    while k < count_i:
-        j = j_next
-        k += 1
-        if k < count_i:
-            j_next = nb.index[i, k]
-        d = xi - x[j]
-        r2 = wp.dot(d, d)
-        if r2 < c.h2:
-            rho += poly6(r2, c.h2, c.poly6_coef)
-            g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
-            grad_i += g
-            sum_grad2 += wp.dot(g, g)
-    out[i] = rho / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
+    return loop
 
 
 @wp.func
@@ -216,31 +183,27 @@ def _delta_one_material(nb: K.Neighbors, i: int, xi: wp.vec3, lam_i: float, x4: 
     return dp * (p.mass[i] / p.rest_density[mat_i])
 
 
-@wp.kernel
-def delta_separate(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3),
-                   lam: wp.array(dtype=float), x4: wp.array(dtype=wp.vec4), wall_grad: wp.array(dtype=wp.vec3),
-                   p: K.Particles, boundary: Boundary, c: K.SolverConstants, offset: int,
-                   x_out: wp.array(dtype=wp.vec3)):
-    """compute_delta_and_collide for one material, grad phi from lambda's pass: the reference for delta_vec4."""
-    i = wp.tid() + offset
-    xi = x_pred[i]
-    lam_i = lam[i]
-    dp = _delta_one_material(nb, i, xi, lam_i, x4, x_pred, lam, 0, p, c) + wall_grad[i] * lam_i
-    x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
+def delta_loop(packed: bool):
+    """compute_delta_and_collide for one material, grad phi from lambda's pass, reading (x*_j, lambda_j) as one vec4
+    a neighbour (packed) or from two arrays (not: the reference)."""
 
+    @wp.kernel(module="unique", enable_backward=False)
+    def delta(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3),
+              lam: wp.array(dtype=float), x4: wp.array(dtype=wp.vec4), wall_grad: wp.array(dtype=wp.vec3),
+              p: K.Particles, boundary: Boundary, c: K.SolverConstants, offset: int,
+              x_out: wp.array(dtype=wp.vec3)):
+        i = wp.tid() + offset
+        xi = x_pred[i]
+        lam_i = lam[i]
+        if wp.static(packed):
+            xl = x4[i]
+            xi = wp.vec3(xl[0], xl[1], xl[2])
+            lam_i = xl[3]
+        dp = _delta_one_material(nb, i, xi, lam_i, x4, x_pred, lam, wp.static(1 if packed else 0), p, c)
+        dp = dp + wall_grad[i] * lam_i
+        x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
 
-@wp.kernel
-def delta_vec4(nb: K.Neighbors, x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3),
-               lam: wp.array(dtype=float), x4: wp.array(dtype=wp.vec4), wall_grad: wp.array(dtype=wp.vec3),
-               p: K.Particles, boundary: Boundary, c: K.SolverConstants, offset: int,
-               x_out: wp.array(dtype=wp.vec3)):
-    """delta_separate reading (x*_j, lambda_j) as one vec4 a neighbour."""
-    i = wp.tid() + offset
-    xl = x4[i]
-    xi = wp.vec3(xl[0], xl[1], xl[2])
-    lam_i = xl[3]
-    dp = _delta_one_material(nb, i, xi, lam_i, x4, x_pred, lam, 1, p, c) + wall_grad[i] * lam_i
-    x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
+    return delta
 
 
 @wp.kernel
@@ -303,12 +266,11 @@ def main():
         passes["delta[no factors]"] = (K.ONE_MATERIAL.compute_delta_and_collide, *passes["delta"][1:])
     if args.variants:
         # the same loops with other memory access: positions as vec4, the next index read ahead, (x*, lambda) as vec4
-        passes["gradient[while]"] = (loop_gradient_while, [s.neighbors, s.x_pred, c], [out])
-        passes["gradient[vec4]"] = (loop_gradient_vec4, [s.neighbors, x4, c], [out])
-        passes["gradient[prefetch]"] = (loop_gradient_prefetch, [s.neighbors, s.x_pred, c], [out])
+        for tag, load in (("while", "vec3"), ("vec4", "vec4"), ("prefetch", "prefetch")):
+            passes[f"gradient[{tag}]"] = (gradient_loop(load), [s.neighbors, s.x_pred, x4, c], [out])
         delta_in = [s.neighbors, s.x_start, s.x_pred, s.lam, x4, wall, s.particles, m.boundary, c]
-        passes["delta[separate]"] = (delta_separate, delta_in, [s.x_iter])
-        passes["delta[vec4]"] = (delta_vec4, delta_in, [s.x_iter])
+        passes["delta[separate]"] = (delta_loop(False), delta_in, [s.x_iter])
+        passes["delta[vec4]"] = (delta_loop(True), delta_in, [s.x_iter])
     if args.variants and not dev.is_cuda:
         flags = wp.config.cpu_compiler_flags
         for tag, opts in (("-ffast-math", {"cpu_compiler_flags": flags + " -ffast-math"}),

@@ -28,28 +28,17 @@ frames = int(args.get("frames", 240))
 up = np.array([float(t) for t in args.get("up", ",".join(map(str, M.SPHERE_LATTICE_UP))).split(",")])
 
 
-def to_y(u):
-    """The rotation taking direction u to +y (Rodrigues' formula; the identity for u along +y)."""
-    u = u / np.linalg.norm(u)
-    k = np.cross(u, [0.0, 1.0, 0.0])
-    sin, cos = np.linalg.norm(k), u[1]
-    if sin < 1e-12:
-        return np.eye(3)
-    k /= sin
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + sin * kx + (1.0 - cos) * kx @ kx
-
-
 n, depth = 14, 8
 c = n * S / 2
 ball = {"material": "boba", "shape": "sphere", "center": [c, depth * S - 3 * S, c], "radius": 2.5 * S}
 if args.get("box"):
-    ball = {"material": "boba", "shape": "box", "lower": [c - 2 * S, 2 * S, c - 2 * S], "upper": [c + 2 * S, 5 * S, c + 2 * S]}
+    ball = {"material": "boba", "shape": "box", "lower": [c - 2 * S, 2 * S, c - 2 * S],
+            "upper": [c + 2 * S, 5 * S, c + 2 * S]}
     up = np.array(M.SPHERE_LATTICE_UP)  # no turn
 sim = pbf.Simulator(pool(ball, n=n, depth=depth), device="cpu")
 m = sim.model
 body = m.particle_body.numpy() >= 0
-turn = to_y(up) @ M.sphere_lattice_rotation().T  # undo the model's tilt, then tilt to `up`
+turn = M.rotation_to_y(up) @ M.sphere_lattice_rotation().T  # undo the model's tilt, then tilt to `up`
 x = m.initial_positions.copy()
 centre = np.array(ball.get("center", [c, 3.5 * S, c]))
 x[body] = (x[body] - centre) @ turn.T + centre

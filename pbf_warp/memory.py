@@ -15,8 +15,8 @@ from .scene import Scene, SceneError
 _VEC3, _FLOAT, _INT = 12, 4, 4
 STATE_BYTES = 2 * _VEC3  # State: particle_x, particle_v
 MODEL_BYTES = 2 * _INT + _FLOAT + _VEC3  # Model: particle_material, particle_mass, particle_body, body_rest
-# SolverPBF: x_grid (= omega = wall_grad), x_start (= omega_vol), x_pred, x_iter, x_cheb, v_a, v_b; density_solve, density_s, density, lam,
-# lam_acc_s, lam_acc; slot_of; and the particles' mass, material and body in slot order
+# SolverPBF: x_grid (= omega = wall_grad), x_start (= omega_vol), x_pred, x_iter, x_cheb, v_a, v_b; density_solve,
+# density_s, density, lam, lam_acc_s, lam_acc; slot_of; and the particles' mass, material and body in slot order
 SOLVER_BYTES = 7 * _VEC3 + 6 * _FLOAT + _INT + _FLOAT + 2 * _INT
 HASH_GRID_BYTES = 2 * 2 * _INT  # solver.CellGrid: key and point_id, 2 n ints each (the radix sort's room)
 # host copies the Model keeps (initial_positions, initial_velocities); on the CPU they share the same memory

@@ -49,16 +49,22 @@ def lattice_counts(lower, upper, spacing: float) -> list[int]:
 SPHERE_LATTICE_UP = (0.22, 0.21, 0.953)
 
 
-def sphere_lattice_rotation() -> np.ndarray:
-    """The rotation [3 x 3] that takes SPHERE_LATTICE_UP to +y (Rodrigues' formula)."""
-    u = np.array(SPHERE_LATTICE_UP, np.float64)
-    u /= np.linalg.norm(u)
-    e = np.array([0.0, 1.0, 0.0])
-    k = np.cross(u, e)
-    sin, cos = np.linalg.norm(k), float(u @ e)
+def rotation_to_y(u) -> np.ndarray:
+    """The rotation [3 x 3] that takes direction u to +y, about their common normal (Rodrigues' formula); the
+    identity for u along +y."""
+    u = np.asarray(u, np.float64) / np.linalg.norm(u)
+    k = np.cross(u, [0.0, 1.0, 0.0])
+    sin, cos = float(np.linalg.norm(k)), float(u[1])
+    if sin < 1e-12:
+        return np.eye(3) if cos > 0.0 else np.diag([1.0, -1.0, -1.0])
     k /= sin
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + sin * kx + (1.0 - cos) * kx @ kx
+
+
+def sphere_lattice_rotation() -> np.ndarray:
+    """The rotation [3 x 3] that takes SPHERE_LATTICE_UP to +y: how a rigid sphere's lattice is tilted."""
+    return rotation_to_y(SPHERE_LATTICE_UP)
 
 
 def lattice_points(lower, upper, spacing: float) -> np.ndarray:
