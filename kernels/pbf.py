@@ -368,7 +368,7 @@ def update_velocity(
     v_out[i] = boundary_velocity(x_pred[i], v, v_arrive, boundary, c.radius, c.contact_margin)
 
 
-def neighbor_passes(multiphase: bool, pair_factors: bool = False):
+def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool = False):
     """The four passes over the neighbour lists that depend on the particles' masses: compute_lambda,
     compute_delta_and_collide, compute_vorticity and apply_confinement_and_xsph, compiled for one material
     (multiphase False: every particle has the same mass and no body, and the terms between different masses are
@@ -509,7 +509,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False):
         dp = wp.vec3(0.0)  # the pressure pair sum without the factor m_i / rho0_i, applied once after the loop
         dp_contact = wp.vec3(0.0)  # the bodies' contact pushes [m]
         L_i = wp.identity(n=3, dtype=float)
-        if wp.static(multiphase):
+        if wp.static(bodies):
             if p.corrected != 0:
                 L_i = p.grad_corr[i]
         count_i = neighbor_count(nb, i)
@@ -541,19 +541,21 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False):
                 else:
                     g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
                 if wp.static(multiphase):
-                    if p.corrected != 0:  # the corrected gradient (correct_gradient), symmetric in i and j
-                        g = (L_i + p.grad_corr[j]) * g * 0.5
+                    if wp.static(bodies):
+                        if p.corrected != 0:  # the corrected gradient (correct_gradient), symmetric in i and j
+                            g = (L_i + p.grad_corr[j]) * g * 0.5
                     mj = p.mass[j]
                     if mj == mi:
                         dp += g * (lam_i + lam[j] + s_corr)
                     else:  # Macklin et al. 2014, Eq. (2), relative to m_i
                         dp += g * (lam_i + lam[j] * (mj / mi) + s_corr * (2.0 * mj / (mi + mj)))
-                    if body_i >= 0:
-                        r = wp.sqrt(r2)
-                        if r < contact and r > 0.0:
-                            body_j = p.body[j]
-                            if body_j >= 0 and body_j != body_i:  # contact between two bodies: keep 2r apart
-                                dp_contact += d * ((contact - r) / r * mj / (mi + mj))
+                    if wp.static(bodies):
+                        if body_i >= 0:
+                            r = wp.sqrt(r2)
+                            if r < contact and r > 0.0:
+                                body_j = p.body[j]
+                                if body_j >= 0 and body_j != body_i:  # contact between two bodies: keep 2r apart
+                                    dp_contact += d * ((contact - r) / r * mj / (mi + mj))
                 else:
                     dp += g * (lam_i + lam[j] + s_corr)
         gphi = wp.vec3(0.0)
@@ -737,10 +739,12 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False):
 
 
 ONE_MATERIAL = neighbor_passes(False)
-SEVERAL_MATERIALS = neighbor_passes(True)
+SEVERAL_MATERIALS = neighbor_passes(True)  # fluids of several densities, no rigid body
+WITH_BODIES = neighbor_passes(True, bodies=True)
 # the CPU's: lambda and vorticity keep each pair's gradient factor for the pass after them
 ONE_MATERIAL_CPU = neighbor_passes(False, pair_factors=True)
 SEVERAL_MATERIALS_CPU = neighbor_passes(True, pair_factors=True)
+WITH_BODIES_CPU = neighbor_passes(True, pair_factors=True, bodies=True)
 
 
 @wp.kernel

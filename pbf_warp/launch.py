@@ -37,7 +37,7 @@ class Launcher:
     def __init__(self, device, workers: int | None = None):
         self.device = wp.get_device(device)
         self.workers = 1 if self.device.is_cuda else (workers or default_cpu_workers())
-        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="pbf-warp") if self.workers > 1 else None
+        self._pool = ThreadPoolExecutor(self.workers - 1, thread_name_prefix="pbf-warp") if self.workers > 1 else None
 
     def __call__(self, kernel, n: int, inputs: list, outputs: list):
         if self._pool is None or n < MIN_SPLIT:
@@ -45,15 +45,19 @@ class Launcher:
             return
         k = self.workers
         bounds = [n * w // k for w in range(k + 1)]
+        # ranges 1 .. k-1 go to the pool, range 0 runs here: the calling thread works instead of waiting
         futures = [
             self._pool.submit(
                 wp.launch, kernel, bounds[w + 1] - bounds[w], [*inputs, bounds[w]], outputs, device=self.device
             )
-            for w in range(k)
+            for w in range(1, k)
             if bounds[w + 1] > bounds[w]
         ]
-        for f in futures:
-            f.result()
+        try:
+            wp.launch(kernel, bounds[1], [*inputs, 0], outputs, device=self.device)
+        finally:
+            for f in futures:
+                f.result()
 
     def close(self):
         if self._pool is not None:

@@ -97,16 +97,21 @@ class SolverPBF:
         # model.particle_count may be lowered below the capacity allocated here: every launch and the hash grid then
         # take only the first particle_count particles.
         self.hooks = None
-        # the neighbour passes compiled for one material or for several, and on the CPU with the pair factors that
-        # lambda and vorticity keep for delta p and confinement (kernels/pbf.py neighbor_passes)
-        if d.is_cuda:
-            self.passes = pbf.SEVERAL_MATERIALS if model.multiphase else pbf.ONE_MATERIAL
+        # the neighbour passes compiled for one material, for several, or for several with rigid bodies, and on the
+        # CPU with the pair factors that lambda and vorticity keep for delta p and confinement (kernels/pbf.py
+        # neighbor_passes)
+        if not model.multiphase:
+            self.passes = pbf.ONE_MATERIAL if d.is_cuda else pbf.ONE_MATERIAL_CPU
+        elif model.body_count == 0:
+            self.passes = pbf.SEVERAL_MATERIALS if d.is_cuda else pbf.SEVERAL_MATERIALS_CPU
         else:
-            self.passes = pbf.SEVERAL_MATERIALS_CPU if model.multiphase else pbf.ONE_MATERIAL_CPU
+            self.passes = pbf.WITH_BODIES if d.is_cuda else pbf.WITH_BODIES_CPU
         wp.load_module(pbf, device=d)  # compile before any threaded launch
         wp.load_module(cell_grid, device=d)
         for kernel in vars(self.passes).values():
-            kernel.module.load(d)
+            # a CPU launch runs the block_dim 1 build (Warp's default there), so load that one, not the module's
+            # default of 256, which no launch here uses
+            kernel.module.load(d, block_dim=1 if d.is_cpu else None)
         if model.body_count:
             wp.load_module(rigid, device=d)
 
