@@ -57,7 +57,7 @@ def cohesion_spline(r: float, h: float, coef: float):
     if r > h or r <= 0.0:
         return 0.0
     a = (h - r) * (h - r) * (h - r) * r * r * r
-    if 2.0 * r > h:
-        return coef * a
     h3 = h * h * h
-    return coef * (2.0 * a - h3 * h3 / 64.0)
+    # both pieces, then a select: the rest spacing 2r is h / 2, so the nearest neighbours sit on either side of the
+    # break at random, and a branch there is mispredicted half the time on the CPU
+    return wp.where(2.0 * r > h, coef * a, coef * (2.0 * a - h3 * h3 / 64.0))
