@@ -48,6 +48,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="with --export: time only the writer processes, for these counts (frames/s sustained, and "
                         "what a device stand-in solver pays per frame); with --overhead: the export "
                         "configuration's writer processes (one count; default: the exporter's)")
+    b.add_argument("--rounds", type=int, default=None, metavar="N",
+                   help="with --overhead: timed rounds, each a block of --frames frames of every configuration in turn "
+                        "(default: 3); more rounds of fewer frames steady the medians on a shared machine")
     b.add_argument("--solver-ms", type=float, default=None, metavar="MS",
                    help="with --export --writers: the device stand-in solver's frame [ms] (default: half of one "
                         "writer's time for a layer)")
@@ -198,6 +201,8 @@ def _cmd_bench(args) -> int:
 
         if args.frames < 1:
             raise BadInput(f"--frames {args.frames}: must be at least 1")
+        if args.rounds is not None and args.rounds < 1:
+            raise BadInput(f"--rounds {args.rounds}: must be at least 1")
         default = [1_000_000] if device.is_cuda else [64_000]
     else:
         default = bench.DEFAULT_SIZES["cuda" if device.is_cuda else "cpu"]
@@ -207,7 +212,7 @@ def _cmd_bench(args) -> int:
         raise BadInput(str(e)) from None
     if args.overhead:
         overhead_bench.run(sizes, device, frames=args.frames, as_json=args.json,
-                           writers=writers[0] if writers else None)
+                           writers=writers[0] if writers else None, rounds=args.rounds or overhead_bench.ROUNDS)
         return EXIT_OK
     bench.run(sizes, device, as_json=args.json)
     return EXIT_OK

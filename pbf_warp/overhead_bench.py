@@ -10,9 +10,10 @@ frame (max_substeps = substeps, so the CFL rule cannot give one more work than a
   and surface tension) resting on the water, so the solve takes its multi-material terms;
 - ``export``: the bare scene, every frame handed to a UsdExporter writing into a temporary folder.
 
-They are timed in rounds: in each round every configuration runs a block of frames in turn, so that the load
-of a shared machine falls on all three alike, and the median block of each (ms per frame) is compared with the
-bare one's. A block's time is what the simulating thread spends — Simulator.step and, with export,
+They are timed in rounds (``--rounds``, default 3): in each round every configuration runs a block of frames in
+turn, each round starting with the next one (so that none always follows export's wait for its writers), so that
+the load of a shared machine falls on all three alike, and the median block of each (ms per frame) is compared with
+the bare one's. A block's time is what the simulating thread spends — Simulator.step and, with export,
 UsdExporter.write_frame — plus, for export, the wait at the end of the block until the writers have put every
 frame of the block on disk (UsdExporter.flush): so a writer slower than the solver shows as the cost it is, and
 no writer is still busy while the next configuration is timed.
@@ -70,10 +71,12 @@ class OverheadResult:
     # lengthens wall time, not CPU time; the writer processes' CPU time is not in it)
     cpu_overhead_percent: dict
     export_writers: int = 1  # the writer processes of the export configuration (UsdExporter's default)
+    rounds: int = ROUNDS  # timed rounds (a block of frames of each configuration in turn)
 
 
-def run_one(particle_count: int, device, frames: int = 10, writers: int | None = None) -> OverheadResult:
-    """writers: the export configuration's writer processes (None: UsdExporter's default)."""
+def run_one(particle_count: int, device, frames: int = 10, writers: int | None = None,
+            rounds: int = ROUNDS) -> OverheadResult:
+    """writers: the export configuration's writer processes (None: UsdExporter's default); rounds: timed rounds."""
     device = wp.get_device(device)
     sims = {"bare": Simulator(_scene(particle_count, False), device=device),
             "materials": Simulator(_scene(particle_count, True), device=device),
@@ -88,8 +91,11 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
     with tempfile.TemporaryDirectory(prefix="pbf-warp-overhead-") as tmp:
         with UsdExporter(Path(tmp) / "overhead.usd", fps=sims["export"].scene.simulation.fps,
                          writers=writers) as exporter:
-            for r in range(ROUNDS + 1):  # round 0 warms up (compiles, captures the graphs, starts the writers)
-                for name, sim in sims.items():
+            names = list(sims)
+            for r in range(rounds + 1):  # round 0 warms up (compiles, captures the graphs, starts the writers)
+                # each round starts with the next configuration, so none is always the one after export's wait
+                for name in names[r % 3:] + names[: r % 3]:
+                    sim = sims[name]
                     block = WARMUP_FRAMES if r == 0 else frames
                     wp.synchronize_device(device)
                     t0, c0 = time.perf_counter(), time.process_time()
@@ -116,18 +122,20 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
         cpu_ms_per_frame=med_cpu,
         cpu_overhead_percent={k: 100.0 * (v / med_cpu["bare"] - 1.0) for k, v in med_cpu.items() if k != "bare"},
         export_writers=exporter.writers,
+        rounds=rounds,
     )
 
 
-def run(sizes, device, frames: int = 10, as_json: bool = False, writers: int | None = None) -> list[OverheadResult]:
+def run(sizes, device, frames: int = 10, as_json: bool = False, writers: int | None = None,
+        rounds: int = ROUNDS) -> list[OverheadResult]:
     results = []
     for n in sizes:
-        r = run_one(n, device, frames, writers)
+        r = run_one(n, device, frames, writers, rounds)
         results.append(r)
         if not as_json:
             ms = r.ms_per_frame
             print(f"{r.particles:>9d} particles  [{r.device}, {r.substeps_per_frame} substeps/frame, median of "
-                  f"{ROUNDS} rounds of {r.frames} frames each]  bare {ms['bare']:.2f} ms/frame  "
+                  f"{r.rounds} rounds of {r.frames} frames each]  bare {ms['bare']:.2f} ms/frame  "
                   f"materials {ms['materials']:.2f} ({r.overhead_percent['materials']:+.1f} %)  "
                   f"export {ms['export']:.2f} ({r.overhead_percent['export']:+.1f} %, {r.export_writers} writer "
                   f"process(es))", flush=True)

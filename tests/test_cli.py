@@ -72,6 +72,7 @@ BAD_INPUT = [
     (["bench", "--export", "--writers", "0"], "--writers"),
     (["bench", "--export", "--writers", "2,x"], "--writers"),
     (["bench", "--overhead", "--writers", "2,4"], "--writers"),
+    (["bench", "--overhead", "--rounds", "0"], "--rounds"),
     (["bench", "--writers", "2"], "--writers"),
     (["bench", "--export", "--solver-ms", "5"], "--solver-ms"),
     (["bench", "--export", "--writers", "2", "--solver-ms", "0"], "--solver-ms"),
@@ -166,11 +167,11 @@ def test_bench_overhead_compares_like_with_like(capsys):
     bare, mats = pbf.Simulator(_scene(1000, False), device="cpu"), pbf.Simulator(_scene(1000, True), device="cpu")
     assert bare.particle_count == mats.particle_count and not bare.model.multiphase and mats.model.multiphase
     assert sorted(set(mats.material_names)) == ["oil", "water"]
-    assert main(["bench", "--overhead", "--sizes", "1k", "--frames", "2", "--json"]) == 0
+    assert main(["bench", "--overhead", "--sizes", "1k", "--frames", "2", "--rounds", "2", "--json"]) == 0
     import json
 
     (r,) = json.loads(capsys.readouterr().out)
-    assert r["particles"] == bare.particle_count and r["substeps_per_frame"] == 4
+    assert r["particles"] == bare.particle_count and r["substeps_per_frame"] == 4 and r["rounds"] == 2
     assert set(r["ms_per_frame"]) == {"bare", "materials", "export"} and min(r["ms_per_frame"].values()) > 0
 
 
