@@ -41,18 +41,21 @@ from .sph import cohesion_spline, poly6, spiky_factor, spiky_grad
 # Compilation. On CUDA the module is built with fast math (approximate division and square root, denormals flushed
 # to zero: float32 physics loses nothing it needs), with Warp's lean launches (default_grid_stride False: one thread
 # an index and an early return instead of a grid-stride loop, which frees the loop's 64-bit counter), and the
-# neighbour passes with a register cap: 32 a thread for one material's lambda and delta p, 40 for the rest
+# neighbour passes with a register cap: 32 a thread for lambda and delta p without bodies, 40 for the rest
 # (uncapped they used 78-80, 37.5 % occupancy). On an H100 at 1M particles (benchmarks/pass_anatomy.py --variants,
 # `pbf-warp bench --device cuda`, all in one session): fast math and a 64-register cap had cut lambda and delta p by
 # 29-32 %; 48 registers instead of 64 took the substep from 3.90 to 3.58 ms; lean launches 3.58 -> 3.39, 40
 # registers 3.41, both 3.20; 32 registers for all four passes 3.16 (lambda and delta p faster, confinement 0.31 ->
 # 0.43 ms: it spills), so 32 for the two solve passes and 40 for the velocity passes: 2.98 ms (4M: 12.00 against
-# 14.64). The several-material solve passes keep 40 (at 32 or 48 the materials frame was slower: 18.1 / 18.5 ms
-# against 17.7). A cap on the list build was slower at 4M (40: 3.91 ms, 32: 4.34, uncapped 3.75). None of this
-# changes the CPU build. Nothing here is differentiated, so no backward code is generated.
+# 14.64). The solve passes with rigid bodies keep 40 (with the bodies' terms in them, 32 or 48 made the materials frame
+# slower: 18.1 / 18.5 ms against 17.7); without those terms (neighbor_passes' bodies) the several-material ones take
+# 32: the overhead bench's oil-on-water scene, a frame of 4 substeps replayed as a graph, 14.11 ms at 32 against
+# 14.50 at 40, 14.58 at 36 and 15.26 for the passes with the bodies' terms at 40 (H100, 1M, same call). A cap on the
+# list build was slower at 4M (40: 3.91 ms, 32: 4.34, uncapped 3.75). None of this changes the CPU build. Nothing here is differentiated, so no backward code is generated.
 MODULE_OPTIONS = {"fast_math": True, "enable_backward": False, "default_grid_stride": False}
 wp.set_module_options(MODULE_OPTIONS)
-SOLVE_PASS_REGISTERS = {False: 32, True: 40}  # compute_lambda, compute_delta_and_collide; by multiphase
+# compute_lambda, compute_delta_and_collide, by neighbor_passes' variant: one material, several, with bodies
+SOLVE_PASS_REGISTERS = {"one": 32, "several": 32, "bodies": 40}
 VELOCITY_PASS_REGISTERS = 40  # compute_vorticity, apply_confinement_and_xsph
 # NEIGHBOR_LOOP: the loops over a neighbour list, and over a slot range in build_neighbors, are while loops whose
 # counter steps right after the index is read, not `for k in range(n)`: Warp's C++ range iterator costs the CPU
@@ -373,9 +376,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     compute_delta_and_collide, compute_vorticity and apply_confinement_and_xsph, compiled for one material
     (multiphase False: every particle has the same mass and no body, and the terms between different masses are
     left out at compile time, which saves registers and instructions in every pass) or for several (Particles'
-    masses, materials and bodies read per neighbour). Returns them as a SimpleNamespace; pbf_warp.solver picks one
-    by Model.multiphase and the device. Each kernel is a module of its own (module="unique"), built with
-    MODULE_OPTIONS.
+    masses and materials read per neighbour), and with bodies True also the rigid bodies' terms of delta p (the
+    corrected kernel gradient L_i, nine floats held over the loop, and the push between two bodies' particles),
+    which fluids of several densities alone do without. Returns them as a SimpleNamespace; pbf_warp.solver picks
+    one by Model.multiphase, Model.body_count and the device. Each kernel is a module of its own (module="unique"),
+    built with MODULE_OPTIONS.
 
     pair_factors (the CPU's): compute_lambda and compute_vorticity keep each list entry's spiky gradient factor,
     grad W_ij = f_ij x_ij (kernels/sph.py spiky_factor), in Neighbors.factor, and the pass after each at the same
@@ -384,8 +389,9 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     benchmarks/pass_anatomy.py). On CUDA it is left out: the factors take another 4 bytes a list entry (256 B a
     particle, over the 512-byte budget), and there the passes wait on memory latency rather than on arithmetic.
     """
+    solve_registers = SOLVE_PASS_REGISTERS["bodies" if bodies else ("several" if multiphase else "one")]
 
-    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=SOLVE_PASS_REGISTERS[multiphase])
+    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=solve_registers)
     def compute_lambda(
         nb: Neighbors,
         x_pred: wp.array(dtype=wp.vec3),
@@ -457,7 +463,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         wall_grad[i] = gphi  # the boundary term's gradient at x*_i, which the delta p pass after this one reuses
 
 
-    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=SOLVE_PASS_REGISTERS[multiphase])
+    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=solve_registers)
     def compute_delta_and_collide(
         nb: Neighbors,
         x: wp.array(dtype=wp.vec3),

@@ -41,9 +41,10 @@ def _build_parser() -> argparse.ArgumentParser:
     b.add_argument("--overhead", action="store_true",
                    help="what materials and USD export add per frame over the bare solver (default sizes: 64k on the "
                         "CPU, 1M on CUDA)")
-    b.add_argument("--frames", type=int, default=10,
-                   help="frames written per size with --export, or per timed block of each configuration with --overhead "
-                        "(default: 10)")
+    b.add_argument("--frames", type=int, default=None,
+                   help="frames written per size with --export (default: 10), or per timed block of each configuration "
+                        "with --overhead (default: 60 on CUDA, one second of animation and more frames than the "
+                        "exporter's slots, so a writer slower than the solver shows in every block; 10 on the CPU)")
     b.add_argument("--writers", default=None, metavar="N[,M...]",
                    help="with --export: time only the writer processes, for these counts (frames/s sustained, and "
                         "what a device stand-in solver pays per frame); with --overhead: the export "
@@ -182,6 +183,7 @@ def _cmd_bench(args) -> int:
     if args.export:
         from . import export_bench
 
+        args.frames = 10 if args.frames is None else args.frames
         if args.frames < 1:
             raise BadInput(f"--frames {args.frames}: must be at least 1")
         try:
@@ -199,6 +201,8 @@ def _cmd_bench(args) -> int:
     if args.overhead:
         from . import overhead_bench
 
+        if args.frames is None:
+            args.frames = 60 if device.is_cuda else 10
         if args.frames < 1:
             raise BadInput(f"--frames {args.frames}: must be at least 1")
         if args.rounds is not None and args.rounds < 1:

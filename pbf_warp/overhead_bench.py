@@ -16,7 +16,11 @@ the load of a shared machine falls on all three alike, and the median block of e
 the bare one's. A block's time is what the simulating thread spends — Simulator.step and, with export,
 UsdExporter.write_frame — plus, for export, the wait at the end of the block until the writers have put every
 frame of the block on disk (UsdExporter.flush): so a writer slower than the solver shows as the cost it is, and
-no writer is still busy while the next configuration is timed.
+no writer is still busy while the next configuration is timed. That wait for the block's last layers is paid once
+a block, where a run pays it once at its end, so a short block overstates export's cost per frame: on an H100 at 1M
+particles with 8 writers, blocks of 10 frames read +23 to +26 %, blocks of 60 +9.2 to +9.9 % (the simulating
+process's CPU time +6.2 to +6.5 % in both). Hence blocks of 60 frames on CUDA by default (one second of animation,
+and more frames than the exporter's slots, so a writer slower than the solver would also stall write_frame).
 """
 
 from __future__ import annotations
