@@ -51,7 +51,8 @@ from .sph import cohesion_spline, poly6, spiky_factor, spiky_grad
 # slower: 18.1 / 18.5 ms against 17.7); without those terms (neighbor_passes' bodies) the several-material ones take
 # 32: the overhead bench's oil-on-water scene, a frame of 4 substeps replayed as a graph, 14.11 ms at 32 against
 # 14.50 at 40, 14.58 at 36 and 15.26 for the passes with the bodies' terms at 40 (H100, 1M, same call). A cap on the
-# list build was slower at 4M (40: 3.91 ms, 32: 4.34, uncapped 3.75). None of this changes the CPU build. Nothing here is differentiated, so no backward code is generated.
+# list build was slower at 4M (40: 3.91 ms, 32: 4.34, uncapped 3.75). None of this changes the CPU build. Nothing
+# here is differentiated, so no backward code is generated.
 MODULE_OPTIONS = {"fast_math": True, "enable_backward": False, "default_grid_stride": False}
 wp.set_module_options(MODULE_OPTIONS)
 # compute_lambda, compute_delta_and_collide, by neighbor_passes' variant: one material, several, with bodies
