@@ -66,6 +66,19 @@ def test_single_material_is_not_multiphase():
     assert not sim.model.multiphase and sim.model.body_count == 0
 
 
+@pytest.mark.parametrize("name, passes", [("dam_break", "ONE_MATERIAL_CPU"), ("oil_water", "SEVERAL_MATERIALS_CPU"),
+                                          ("styrofoam", "WITH_BODIES_CPU")])
+def test_passes_carry_the_body_terms_only_with_bodies(name, passes):
+    # the rigid bodies' terms (corrected gradient, body-body push) are compiled into the passes only for scenes that
+    # have bodies; fluids of several densities take the several-material passes without them
+    from pbf_warp.kernels import pbf as K
+
+    sim = pbf.Simulator(pbf.load_scene(name, overrides={"particles.radius": 0.008}), device="cpu")
+    assert sim.solver.passes is getattr(K, passes)
+    assert sim.model.multiphase == (passes != "ONE_MATERIAL_CPU")
+    assert (sim.model.body_count > 0) == (passes == "WITH_BODIES_CPU")
+
+
 def test_interface_reads_no_false_density():
     # at rest on the lattice, a particle beside one of another density reads its own rest density: the number
     # density of Solenthaler & Pajarola, not sum_j m_j W_ij (which reads 5 % off across oil | water)
