@@ -15,7 +15,7 @@ import numpy as np
 import warp as wp
 
 import pbf_warp as pbf
-from pbf_warp.bench import parse_sizes
+from pbf_warp.bench import _phase_times, parse_sizes
 from pbf_warp.overhead_bench import _scene
 
 ROUNDS, SUBSTEPS = 8, 2  # alternating rounds, substeps of each configuration a round
@@ -28,36 +28,20 @@ def main():
     ap.add_argument("--after", type=int, default=3)
     ap.add_argument("--cpu-time", action="store_true")
     args = ap.parse_args()
-    dev = args.device
     clock = time.thread_time if args.cpu_time else time.perf_counter
     (n,) = parse_sizes(args.size)
-    sims = {k: pbf.Simulator(_scene(n, k == "materials"), device=dev) for k in ("bare", "materials")}
+    sims = {k: pbf.Simulator(_scene(n, k == "materials"), device=args.device) for k in ("bare", "materials")}
     for sim in sims.values():
         for _ in range(args.after):
             sim.step()
-    calls = {k: {} for k in sims}
-    for name, sim in sims.items():
-        s = sim.solver
-        for nm in s.PHASES:
-            fn = getattr(type(s), nm)
-
-            def run(*a, fn=fn, nm=nm, s=s, name=name, **kw):
-                wp.synchronize_device(dev)
-                t = clock()
-                fn(s, *a, **kw)
-                wp.synchronize_device(dev)
-                calls[name].setdefault(nm, []).append(1e3 * (clock() - t))
-
-            setattr(s, nm, run)
+    rounds = {k: [] for k in sims}  # each round's ms per substep of every phase (pbf_warp.bench's phase timing)
     for _ in range(ROUNDS):
-        for sim in sims.values():
-            for _ in range(SUBSTEPS):
-                sim.solver.step(sim.state, sim.state, sim.frame_dt / sim.scene.simulation.substeps)
-    steps = ROUNDS * SUBSTEPS
-    print(f"{sims['bare'].particle_count} particles on {wp.get_device(dev).name}, after {args.after} frames, "
-          f"ms per substep ({'CPU time of this thread' if args.cpu_time else 'wall'}), median call x calls:")
-    for name, d in calls.items():
-        per = {nm[1:]: float(np.median(v)) * len(v) / steps for nm, v in d.items()}
+        for name, sim in sims.items():
+            rounds[name].append(_phase_times(sim, SUBSTEPS, clock))
+    print(f"{sims['bare'].particle_count} particles on {wp.get_device(args.device).name}, after {args.after} frames, "
+          f"ms per substep ({'CPU time of this thread' if args.cpu_time else 'wall'}), median of {ROUNDS} rounds:")
+    for name, rs in rounds.items():
+        per = {k: float(np.median([r[k] for r in rs])) for k in rs[0]}
         print(f"  {name:10s} total {sum(per.values()):8.3f}  " +
               "  ".join(f"{k} {v:.3f}" for k, v in per.items() if v >= 0.005))
 

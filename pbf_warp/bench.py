@@ -67,8 +67,9 @@ def _array_bytes(*objects) -> int:
     return total
 
 
-def _phase_times(sim: Simulator, substeps: int) -> dict:
-    """ms per substep of each phase of SolverPBF.step, timed one by one with a device sync around each."""
+def _phase_times(sim: Simulator, substeps: int, clock=time.perf_counter) -> dict:
+    """ms per substep of each phase of SolverPBF.step, timed one by one with a device sync around each. clock: the
+    wall clock, or e.g. time.thread_time (the CPU time of this thread, where every launch runs on it)."""
     solver = sim.solver
     totals = {name.lstrip("_"): 0.0 for name in solver.PHASES}
     originals = {name: getattr(solver, name) for name in solver.PHASES}
@@ -76,10 +77,10 @@ def _phase_times(sim: Simulator, substeps: int) -> dict:
     def timed(name, fn):
         def run(*args, **kwargs):
             wp.synchronize_device(sim.device)
-            t = time.perf_counter()
+            t = clock()
             fn(*args, **kwargs)
             wp.synchronize_device(sim.device)
-            totals[name.lstrip("_")] += time.perf_counter() - t
+            totals[name.lstrip("_")] += clock() - t
 
         return run
 

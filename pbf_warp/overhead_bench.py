@@ -98,7 +98,7 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
             names = list(sims)
             for r in range(rounds + 1):  # round 0 warms up (compiles, captures the graphs, starts the writers)
                 # each round starts with the next configuration, so none is always the one after export's wait
-                for name in names[r % 3:] + names[: r % 3]:
+                for name in names[r % len(names):] + names[: r % len(names)]:
                     sim = sims[name]
                     block = WARMUP_FRAMES if r == 0 else frames
                     wp.synchronize_device(device)

@@ -93,11 +93,6 @@ class Simulator:
         self._graphs: dict[int, object] = {}  # one captured frame per substep count
         self._frames_stepped = 0  # by this object: the first runs eagerly, loading everything
 
-    @property
-    def dt(self) -> float:
-        """The substep [s] of the next frame."""
-        return self.frame_dt / self.substeps
-
     # -- properties of the public contract
     @property
     def time(self) -> float:
