@@ -1,12 +1,13 @@
 """What materials and export add to a frame: ``pbf-warp bench --overhead``.
 
-Three simulations of the standard block (pbf_warp.bench.standard_scene) at rest in a tank of its own width
-(so the work per frame stays the same frame after frame: a released block soon moves faster than 4 substeps a
-frame allow at large sizes, and then each configuration does different work), each at a fixed 4 substeps a
-frame (max_substeps = substeps, so the CFL rule cannot give one more work than another):
+Three simulations of a slab of water on the rest lattice (the standard benchmark's spacing 2r, h = 4r and radius)
+at rest in a tank of its own footprint, at most SLAB_LAYERS particles deep (so the work per frame stays the same
+frame after frame: a released block soon moves faster than 4 substeps a frame allow at large sizes, and a deeper
+block does not stay at rest either, see SLAB_LAYERS), each at a fixed 4 substeps a frame (max_substeps =
+substeps, so the CFL rule cannot give one more work than another):
 
 - ``bare``: water only, nothing written;
-- ``materials``: the same particles, the upper half of the block oil (another rest density, viscosity, s_corr
+- ``materials``: the same particles, the upper half of the slab oil (another rest density, viscosity, s_corr
   and surface tension) resting on the water, so the solve takes its multi-material terms;
 - ``export``: the bare scene, every frame handed to a UsdExporter writing into a temporary folder.
 
@@ -34,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from .bench import RADIUS, standard_scene
+from .bench import RADIUS
 from .scene import scene_from_dict
 from .simulator import Simulator
 
@@ -42,24 +43,36 @@ WARMUP_FRAMES = 3
 ROUNDS = 3
 
 
+# The slab's depth in particles. A block that is deeper at 4 substeps and 4 iterations a frame does not stay at
+# rest: the standard benchmark's cube of 1M particles (100 deep) held in a tank of its own width reached an rms
+# speed of 3.9 m/s after 80 frames on an H100 (oil and water then mixed: 49 % of the neighbour pairs across the two,
+# 0.7 % at frame 3), and on this project's CPU a column 72 deep (24 x 72 x 24) reached 2.5 m/s within 10 frames,
+# 60 deep (8 x 60 x 8) 1.4 m/s, while 40 deep stayed below 0.2 m/s (the standard cube of 64k, 40 deep: 0.016 m/s
+# after 80 frames). Comparing such frames compares splashing, not the cost of the materials' terms.
+SLAB_LAYERS = 32
+
+
 def _scene(particle_count: int, materials: bool):
-    base = standard_scene(particle_count)
-    lo, hi = base.fluids[0].lower, base.fluids[0].upper
-    side = hi[1] - lo[1]
+    """The slab of about particle_count particles: a cube while that is at most SLAB_LAYERS deep, else SLAB_LAYERS
+    deep on a square footprint; with materials its upper half (a whole number of layers) is oil."""
+    cube = max(4, int(round(particle_count ** (1.0 / 3.0))))
+    layers = min(cube, SLAB_LAYERS)
+    across = cube if layers == cube else max(4, int(round((particle_count / layers) ** 0.5)))
+    side, depth = across * 2.0 * RADIUS, layers * 2.0 * RADIUS
     raw = {
-        "name": base.name + ("_materials" if materials else ""),
-        "description": "standard benchmark block" + (", upper half oil" if materials else ""),
+        "name": f"bench_slab_{across}x{layers}" + ("_materials" if materials else ""),
+        "description": "benchmark slab of water at rest" + (", upper half oil" if materials else ""),
         "simulation": {"fps": 60, "substeps": 4, "max_substeps": 4, "iterations": 4},
-        "domain": {"lower": list(base.domain.lower), "upper": [hi[0], base.domain.upper[1], hi[2]]},
+        # the tank: the slab's footprint, half as tall again as the slab
+        "domain": {"lower": [0.0, 0.0, 0.0], "upper": [side, 1.5 * depth, side]},
         "particles": {"radius": RADIUS},
     }
     if materials:
-        # split on a lattice plane (spacing 2r), so the two blocks hold the same particles as the one
-        mid = lo[1] + round(side / 2 / (2 * RADIUS)) * 2 * RADIUS
-        raw["fluid"] = [{"material": "water", "lower": list(lo), "upper": [hi[0], mid, hi[2]]},
-                        {"material": "oil", "lower": [lo[0], mid, lo[2]], "upper": list(hi)}]
+        mid = (layers // 2) * 2.0 * RADIUS  # on a lattice plane, so the two blocks hold the particles of the one
+        raw["fluid"] = [{"material": "water", "lower": [0.0, 0.0, 0.0], "upper": [side, mid, side]},
+                        {"material": "oil", "lower": [0.0, mid, 0.0], "upper": [side, depth, side]}]
     else:
-        raw["fluid"] = [{"material": "water", "lower": list(lo), "upper": list(hi)}]
+        raw["fluid"] = [{"material": "water", "lower": [0.0, 0.0, 0.0], "upper": [side, depth, side]}]
     return scene_from_dict(raw, "bench")
 
 
@@ -76,6 +89,9 @@ class OverheadResult:
     cpu_overhead_percent: dict
     export_writers: int = 1  # the writer processes of the export configuration (UsdExporter's default)
     rounds: int = ROUNDS  # timed rounds (a block of frames of each configuration in turn)
+    # configuration -> rms particle speed [m/s] after the last round: the slab should have stayed at rest (a few
+    # cm/s), else the configurations did different work
+    rms_speed: dict | None = None
 
 
 def run_one(particle_count: int, device, frames: int = 10, writers: int | None = None,
@@ -116,6 +132,7 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
     med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
     med_cpu = {k: 1e3 * float(np.median(v)) for k, v in cpu.items()}
     substeps = {s.substep_history[-1] for s in sims.values()}
+    rms = {k: float(np.sqrt((s.velocities() ** 2).sum(axis=1).mean())) for k, s in sims.items()}
     return OverheadResult(
         device=f"{device.alias} ({device.name})",
         particles=counts["bare"],
@@ -127,6 +144,7 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
         cpu_overhead_percent={k: 100.0 * (v / med_cpu["bare"] - 1.0) for k, v in med_cpu.items() if k != "bare"},
         export_writers=exporter.writers,
         rounds=rounds,
+        rms_speed=rms,
     )
 
 
@@ -147,6 +165,9 @@ def run(sizes, device, frames: int = 10, as_json: bool = False, writers: int | N
             print(f"{'':>19}CPU time of this process: bare {c['bare']:.2f} ms/frame  materials {c['materials']:.2f} "
                   f"({r.cpu_overhead_percent['materials']:+.1f} %)  export {c['export']:.2f} "
                   f"({r.cpu_overhead_percent['export']:+.1f} %)", flush=True)
+            v = r.rms_speed
+            print(f"{'':>19}rms speed at the end (the slab at rest: a few cm/s): bare {v['bare']:.3f} m/s  materials "
+                  f"{v['materials']:.3f}  export {v['export']:.3f}", flush=True)
     if as_json:
         print(json.dumps([asdict(r) for r in results], indent=2))
     return results
