@@ -248,6 +248,7 @@ def main():
     x4 = wp.zeros(n, dtype=wp.vec4, device=dev)  # (x*, lambda) packed, for the vec4 variants
     wp.launch(pack_vec4, n, [s.x_pred, s.lam, 0], [x4], device=dev)
     several = K.SEVERAL_MATERIALS if dev.is_cuda else K.SEVERAL_MATERIALS_CPU
+    s.neighbors.mixed.fill_(1)  # lambda[several]: every particle evaluates the terms between materials
     passes = {
         "count": (loop_count, [s.neighbors], [out]),
         "gather": (loop_gather, [s.neighbors, s.x_pred], [out]),

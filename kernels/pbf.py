@@ -120,6 +120,10 @@ class Neighbors:
     # A member here rather than a kernel argument: Warp's CPU build specialises a kernel for contiguous arrays only
     # while its arguments are one-dimensional, and without that lambda and delta p ran 7-10 % slower on the CPU
     factor: wp.array2d(dtype=float)
+    # 1 where some entry of the slot's list is of another material, else 0: written by the first lambda pass of a
+    # substep in the several-material passes without rigid bodies (neighbor_passes), and read by the passes after it,
+    # which skip the per-pair material terms of a particle whose neighbours are all of its own material
+    mixed: wp.array(dtype=int)
 
 
 @wp.func
@@ -383,6 +387,14 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     one by Model.multiphase, Model.body_count and the device. Each kernel is a module of its own (module="unique"),
     built with MODULE_OPTIONS.
 
+    Several materials without bodies: the first lambda pass of a substep (first = 1) also marks in Neighbors.mixed
+    each particle with an entry of another material in its list (within h or not), and the passes after it (lambda,
+    delta p from a lambda pass, vorticity, confinement) evaluate the per-pair terms between materials (the mass
+    ratio, the mean s_corr and XSPH coefficient, the material compare) only for marked particles: the others, all
+    but those near an interface, run the one-material pair terms, which give them the same numbers bit for bit
+    (their neighbours' masses equal theirs). With bodies every particle keeps them (two bodies of one material
+    must still push each other apart).
+
     pair_factors (the CPU's): compute_lambda and compute_vorticity keep each list entry's spiky gradient factor,
     grad W_ij = f_ij x_ij (kernels/sph.py spiky_factor), in Neighbors.factor, and the pass after each at the same
     positions (delta p, confinement) reads f_ij instead of taking a square root and a division per pair: the same
@@ -391,6 +403,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     particle, over the 512-byte budget), and there the passes wait on memory latency rather than on arithmetic.
     """
     solve_registers = SOLVE_PASS_REGISTERS["bodies" if bodies else ("several" if multiphase else "one")]
+    flagged = multiphase and not bodies  # Neighbors.mixed is written and read (see above)
 
     @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=solve_registers)
     def compute_lambda(
@@ -421,17 +434,28 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         """
         i = wp.tid() + offset
         xi = x_pred[i]
-        rho0 = p.rest_density[p.material[i]]
+        mat_i = p.material[i]
+        rho0 = p.rest_density[mat_i]
         mi = p.mass[i]
         rho = mi * c.poly6_zero
         vol = mi / rho0
         grad_i = wp.vec3(0.0)
         sum_grad2 = float(0.0)
+        mixed_i = int(1)  # evaluate the terms between materials for this particle
+        if wp.static(flagged):
+            if first != 0:
+                mixed_i = 0  # found below
+            else:
+                mixed_i = nb.mixed[i]
         count_i = neighbor_count(nb, i)
         k = int(0)
         while k < count_i:  # not range(): see NEIGHBOR_LOOP
             j = nb.index[i, k]
             k += 1
+            if wp.static(flagged):
+                if first != 0:  # every list entry, within h or not: a later pass may find it within h
+                    if p.material[j] != mat_i:
+                        mixed_i = 1
             d = xi - x_pred[j]
             r2 = wp.dot(d, d)
             if r2 < c.h2:
@@ -443,13 +467,17 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                 grad_i += g
                 g2 = wp.dot(g, g)
                 if wp.static(multiphase):  # Solenthaler & Pajarola 2008, Eq. (5); Macklin et al. 2014, Eq. (2)
-                    mj = p.mass[j]
-                    if mj != mi:  # most pairs are of one mass: they skip the division
-                        g2 = g2 * (mi / mj)
+                    if mixed_i != 0:
+                        mj = p.mass[j]
+                        if mj != mi:  # most pairs are of one mass: they skip the division
+                            g2 = g2 * (mi / mj)
                 sum_grad2 += g2
             else:
                 if wp.static(pair_factors):
                     nb.factor[i, k - 1] = 0.0
+        if wp.static(flagged):
+            if first != 0:
+                nb.mixed[i] = mixed_i
         phi, gphi = boundary_density(xi, boundary, c.h)
         rho += rho0 * phi
         grad_i += gphi
@@ -519,6 +547,10 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         if wp.static(bodies):
             if p.corrected != 0:
                 L_i = p.grad_corr[i]
+        mixed_i = int(1)  # evaluate the terms between materials for this particle
+        if wp.static(flagged):
+            if from_lambda != 0:  # the lambda pass before this one marked it (the warm pass has none before it)
+                mixed_i = nb.mixed[i]
         count_i = neighbor_count(nb, i)
         k = int(0)
         while k < count_i:  # not range(): see NEIGHBOR_LOOP
@@ -534,11 +566,12 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                     w = poly6(r2, c.h2, c.poly6_coef)
                     s_corr = -k_i * scorr_scale * wp.max(scorr_power(w * inv_wq_i, n_i) - rest_i, 0.0)
                     if wp.static(multiphase):
-                        mat_j = p.material[j]
-                        if mat_j != mat_i:  # the mean of the two materials' s_corr, so the pair term stays symmetric
-                            s_j = -p.scorr_k[mat_j] * scorr_scale * wp.max(
-                                scorr_power(w * p.scorr_inv_wq[mat_j], p.scorr_n[mat_j]) - p.scorr_rest[mat_j], 0.0)
-                            s_corr = 0.5 * (s_corr + s_j)
+                        if mixed_i != 0:
+                            mat_j = p.material[j]
+                            if mat_j != mat_i:  # the mean of the two materials' s_corr: the pair term stays symmetric
+                                s_j = -p.scorr_k[mat_j] * scorr_scale * wp.max(
+                                    scorr_power(w * p.scorr_inv_wq[mat_j], p.scorr_n[mat_j]) - p.scorr_rest[mat_j], 0.0)
+                                s_corr = 0.5 * (s_corr + s_j)
                 g = wp.vec3(0.0)
                 if wp.static(pair_factors):
                     if from_lambda != 0:  # lambda's f_ij: no square root or division
@@ -551,7 +584,9 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                     if wp.static(bodies):
                         if p.corrected != 0:  # the corrected gradient (correct_gradient), symmetric in i and j
                             g = (L_i + p.grad_corr[j]) * g * 0.5
-                    mj = p.mass[j]
+                    mj = mi
+                    if mixed_i != 0:
+                        mj = p.mass[j]
                     if mj == mi:
                         dp += g * (lam_i + lam[j] + s_corr)
                     else:  # Macklin et al. 2014, Eq. (2), relative to m_i
@@ -620,6 +655,9 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         rho = mi * c.poly6_zero
         num = c.poly6_zero * lam_acc[i]
         den = c.poly6_zero  # the particle itself is in the sum, so den > 0
+        mixed_i = int(1)  # evaluate the terms between materials for this particle
+        if wp.static(flagged):
+            mixed_i = nb.mixed[i]
         count_i = neighbor_count(nb, i)
         k = int(0)
         while k < count_i:  # not range(): see NEIGHBOR_LOOP
@@ -632,8 +670,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                 wij = poly6(r2, c.h2, c.poly6_coef)
                 rho += mi * wij  # Solenthaler & Pajarola 2008, Eq. (5), as in compute_lambda
                 if wp.static(multiphase):
-                    mj = p.mass[j]
-                    num += wij * lam_acc[j] * (mj / mi)
+                    if mixed_i != 0:
+                        mj = p.mass[j]
+                        num += wij * lam_acc[j] * (mj / mi)
+                    else:
+                        num += wij * lam_acc[j]
                 else:
                     num += wij * lam_acc[j]
                 den += wij
@@ -697,6 +738,9 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         dv = wp.vec3(0.0)
         dv_pair = wp.vec3(0.0)
         acc = wp.vec3(0.0)
+        mixed_i = int(1)  # evaluate the terms between materials for this particle
+        if wp.static(flagged):
+            mixed_i = nb.mixed[i]
         count_i = neighbor_count(nb, i)
         k = int(0)
         while k < count_i:  # not range(): see NEIGHBOR_LOOP
@@ -707,7 +751,8 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
             if r2 < c.h2:
                 mj = mi
                 if wp.static(multiphase):
-                    mj = p.mass[j]
+                    if mixed_i != 0:
+                        mj = p.mass[j]
                 wv = omega_vol[j]  # |omega_j| and V_j = m_j / rho_j (compute_vorticity)
                 vol = wv[1]
                 g = wp.vec3(0.0)
@@ -719,7 +764,8 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                 vol_w = poly6(r2, c.h2, c.poly6_coef) * vol
                 same = True
                 if wp.static(multiphase):
-                    same = p.material[j] == mat_i
+                    if mixed_i != 0:
+                        same = p.material[j] == mat_i
                 if same:
                     dv += (v[j] - vi) * vol_w
                     if kappa > 0.0:

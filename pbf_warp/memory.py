@@ -30,8 +30,8 @@ class SceneTooLarge(SceneError):
 
 
 def neighbor_bytes(max_neighbors: int) -> int:
-    """Per-particle bytes of the neighbour lists: a count and max_neighbors indices."""
-    return _INT * (1 + max_neighbors)
+    """Per-particle bytes of the neighbour lists: a count, the mixed-materials mark and max_neighbors indices."""
+    return _INT * (2 + max_neighbors)
 
 
 def bytes_per_particle(max_neighbors: int, device) -> int:

@@ -171,6 +171,9 @@ class SolverPBF:
         # each entry's spiky gradient factor from the lambda (vorticity) pass, for the delta p (confinement) pass after
         # it: the CPU's passes only
         nb.factor = wp.zeros((0, 0) if d.is_cuda else nb.index.shape, dtype=float, device=d)
+        # which particles have a neighbour of another material (the several-material passes without bodies mark them
+        # in the first lambda pass of a substep); 0 everywhere else, which is true of one material
+        nb.mixed = wp.zeros(n, dtype=int, device=d)
         self.neighbors = nb
 
         # Chebyshev weights omega_k (Wang 2015, Eq. (12)) for the spectral radius estimate rho of the Jacobi

@@ -79,6 +79,24 @@ def test_passes_carry_the_body_terms_only_with_bodies(name, passes):
     assert (sim.model.body_count > 0) == (passes == "WITH_BODIES_CPU")
 
 
+def test_particles_beside_another_material_are_marked():
+    # the several-material passes evaluate the terms between materials only for the particles whose list holds a
+    # particle of another material (Neighbors.mixed, from the substep's first lambda pass): against a brute-force
+    # reading of the same lists, the mark is exact, and it is set near the interface only
+    sim = pbf.Simulator(pbf.load_scene("oil_water", overrides={"particles.radius": 0.008}), device="cpu")
+    sim.step()
+    nb, n = sim.solver.neighbors, sim.particle_count
+    count = np.minimum(nb.count.numpy()[:n], nb.index.shape[1])
+    index = nb.index.numpy()[:n]
+    material = sim.solver.particles.material.numpy()[:n]  # slot order, as the lists
+    inside = np.arange(index.shape[1])[None, :] < count[:, None]
+    expected = (inside & (material[index] != material[:, None])).any(axis=1)
+    marked = nb.mixed.numpy()[:n]
+    assert set(np.unique(marked)) <= {0, 1}
+    np.testing.assert_array_equal(marked.astype(bool), expected)
+    assert 0 < expected.sum() < 0.5 * n
+
+
 def test_interface_reads_no_false_density():
     # at rest on the lattice, a particle beside one of another density reads its own rest density: the number
     # density of Solenthaler & Pajarola, not sum_j m_j W_ij (which reads 5 % off across oil | water)
