@@ -109,3 +109,31 @@ def test_export_from_cuda_writes_each_frame_as_handed_over(tmp_path, monkeypatch
         np.testing.assert_array_equal(np.asarray(pts.GetPointsAttr().Get(k), np.float32), s["x"].numpy())
         np.testing.assert_array_equal(np.asarray(pts.GetVelocitiesAttr().Get(k), np.float32), s["v"].numpy())
         np.testing.assert_array_equal(np.asarray(rho.Get(k), np.float32), s["rho"].numpy())
+
+
+def test_cuda_several_materials_mark_the_interface_and_agree_with_the_cpu():
+    # the several-material passes on CUDA: the particles beside another material are marked exactly as a brute-force
+    # reading of the lists says (the lists are slot-major there), and oil on water moves as on the CPU
+    sims = {}
+    for device in ("cpu", "cuda"):
+        sim = pbf.Simulator(pbf.load_scene("oil_water", overrides={"particles.radius": 0.008}), device=device)
+        for _ in range(12):
+            sim.step()
+        sims[device] = sim
+    sim = sims["cuda"]
+    nb, n = sim.solver.neighbors, sim.particle_count
+    count = np.minimum(nb.count.numpy()[:n], nb.index.shape[1])
+    index = nb.index.numpy()[:n]
+    material = sim.solver.particles.material.numpy()[:n]
+    inside = np.arange(index.shape[1])[None, :] < count[:, None]
+    expected = (inside & (material[index] != material[:, None])).any(axis=1)
+    np.testing.assert_array_equal(nb.mixed.numpy()[:n].astype(bool), expected)
+    assert 0 < expected.sum() < n
+    heights = {}
+    for device, s in sims.items():
+        x, ids = s.positions(), s.material_ids()
+        heights[device] = [float(x[ids == k, 1].mean()) for k in range(len(s.material_names))]
+    print(f"oil_water r = 8 mm, 12 frames: mean heights by material cpu {heights['cpu']}, cuda {heights['cuda']}")
+    for hc, hg in zip(heights["cpu"], heights["cuda"]):
+        assert abs(hc - hg) < 0.05 * hc
+    assert abs(sims["cpu"].densities().mean() - sims["cuda"].densities().mean()) < 0.01 * 1000.0
