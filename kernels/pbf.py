@@ -376,7 +376,7 @@ def update_velocity(
     v_out[i] = boundary_velocity(x_pred[i], v, v_arrive, boundary, c.radius, c.contact_margin)
 
 
-def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool = False):
+def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool = False, interface_mark: bool = False):
     """The four passes over the neighbour lists that depend on the particles' masses: compute_lambda,
     compute_delta_and_collide, compute_vorticity and apply_confinement_and_xsph, compiled for one material
     (multiphase False: every particle has the same mass and no body, and the terms between different masses are
@@ -387,13 +387,15 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     one by Model.multiphase, Model.body_count and the device. Each kernel is a module of its own (module="unique"),
     built with MODULE_OPTIONS.
 
-    Several materials without bodies: the first lambda pass of a substep (first = 1) also marks in Neighbors.mixed
+    interface_mark (several materials without bodies; the CPU's for now): the first lambda pass of a substep
+    (first = 1) also marks in Neighbors.mixed
     each particle with an entry of another material in its list (within h or not), and the passes after it (lambda,
     delta p from a lambda pass, vorticity, confinement) evaluate the per-pair terms between materials (the mass
     ratio, the mean s_corr and XSPH coefficient, the material compare) only for marked particles: the others, all
     but those near an interface, run the one-material pair terms, which give them the same numbers bit for bit
     (their neighbours' masses equal theirs). With bodies every particle keeps them (two bodies of one material
-    must still push each other apart).
+    must still push each other apart). The CUDA passes do not mark yet: the mark went in when no GPU could be had
+    to measure it there (tests/test_cuda.py checks it where the passes have it).
 
     pair_factors (the CPU's): compute_lambda and compute_vorticity keep each list entry's spiky gradient factor,
     grad W_ij = f_ij x_ij (kernels/sph.py spiky_factor), in Neighbors.factor, and the pass after each at the same
@@ -403,7 +405,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     particle, over the 512-byte budget), and there the passes wait on memory latency rather than on arithmetic.
     """
     solve_registers = SOLVE_PASS_REGISTERS["bodies" if bodies else ("several" if multiphase else "one")]
-    flagged = multiphase and not bodies  # Neighbors.mixed is written and read (see above)
+    flagged = interface_mark and multiphase and not bodies  # Neighbors.mixed is written and read (see above)
 
     @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=solve_registers)
     def compute_lambda(
@@ -788,7 +790,8 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         v_out[i] = out
 
     return SimpleNamespace(compute_lambda=compute_lambda, compute_delta_and_collide=compute_delta_and_collide,
-                           compute_vorticity=compute_vorticity, apply_confinement_and_xsph=apply_confinement_and_xsph)
+                           compute_vorticity=compute_vorticity, apply_confinement_and_xsph=apply_confinement_and_xsph,
+                           interface_mark=flagged)
 
 
 ONE_MATERIAL = neighbor_passes(False)
@@ -796,7 +799,7 @@ SEVERAL_MATERIALS = neighbor_passes(True)  # fluids of several densities, no rig
 WITH_BODIES = neighbor_passes(True, bodies=True)
 # the CPU's: lambda and vorticity keep each pair's gradient factor for the pass after them
 ONE_MATERIAL_CPU = neighbor_passes(False, pair_factors=True)
-SEVERAL_MATERIALS_CPU = neighbor_passes(True, pair_factors=True)
+SEVERAL_MATERIALS_CPU = neighbor_passes(True, pair_factors=True, interface_mark=True)
 WITH_BODIES_CPU = neighbor_passes(True, pair_factors=True, bodies=True)
 
 

@@ -111,7 +111,8 @@ class SolverPBF:
         for kernel in vars(self.passes).values():
             # a CPU launch runs the block_dim 1 build (Warp's default there), so load that one, not the module's
             # default of 256, which no launch here uses
-            kernel.module.load(d, block_dim=1 if d.is_cpu else None)
+            if isinstance(kernel, wp.Kernel):
+                kernel.module.load(d, block_dim=1 if d.is_cpu else None)
         if model.body_count:
             wp.load_module(rigid, device=d)
 

@@ -85,6 +85,7 @@ def test_particles_beside_another_material_are_marked():
     # reading of the same lists, the mark is exact, and it is set near the interface only
     sim = pbf.Simulator(pbf.load_scene("oil_water", overrides={"particles.radius": 0.008}), device="cpu")
     sim.step()
+    assert sim.solver.passes.interface_mark
     nb, n = sim.solver.neighbors, sim.particle_count
     count = np.minimum(nb.count.numpy()[:n], nb.index.shape[1])
     index = nb.index.numpy()[:n]
