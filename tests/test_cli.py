@@ -173,6 +173,9 @@ def test_bench_overhead_compares_like_with_like(capsys):
     (r,) = json.loads(capsys.readouterr().out)
     assert r["particles"] == bare.particle_count and r["substeps_per_frame"] == 4 and r["rounds"] == 2
     assert set(r["ms_per_frame"]) == {"bare", "materials", "export"} and min(r["ms_per_frame"].values()) > 0
+    # the slab stayed at rest, so every configuration did the same work frame after frame (a few cm/s at most)
+    assert set(r["rms_speed"]) == set(r["ms_per_frame"]) and max(r["rms_speed"].values()) < 0.05
+    assert r["rms_speed"]["export"] == r["rms_speed"]["bare"]  # the same simulation, only written out
 
 
 def test_run_with_several_writers_names_every_frame(tmp_path, capsys):
