@@ -121,8 +121,9 @@ class Neighbors:
     # while its arguments are one-dimensional, and without that lambda and delta p ran 7-10 % slower on the CPU
     factor: wp.array2d(dtype=float)
     # 1 where some entry of the slot's list is of another material, else 0: written by the first lambda pass of a
-    # substep in the several-material passes without rigid bodies (neighbor_passes), and read by the passes after it,
-    # which skip the per-pair material terms of a particle whose neighbours are all of its own material
+    # substep in the passes built with neighbor_passes' interface_mark (the CPU's several-material passes), and read
+    # by the passes after it, which skip the per-pair material terms of a particle whose neighbours are all of its
+    # own material
     mixed: wp.array(dtype=int)
 
 
@@ -388,12 +389,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     built with MODULE_OPTIONS.
 
     interface_mark (several materials without bodies; the CPU's for now): the first lambda pass of a substep
-    (first = 1) also marks in Neighbors.mixed
-    each particle with an entry of another material in its list (within h or not), and the passes after it (lambda,
-    delta p from a lambda pass, vorticity, confinement) evaluate the per-pair terms between materials (the mass
-    ratio, the mean s_corr and XSPH coefficient, the material compare) only for marked particles: the others, all
-    but those near an interface, run the one-material pair terms, which give them the same numbers bit for bit
-    (their neighbours' masses equal theirs). With bodies every particle keeps them (two bodies of one material
+    (first = 1) also marks in Neighbors.mixed each particle with an entry of another material in its list (within
+    h or not), and the passes after it (lambda, delta p from a lambda pass, vorticity, confinement) evaluate the
+    per-pair terms between materials (the mass ratio, the mean s_corr and XSPH coefficient, the material compare)
+    only for marked particles: the others, all but those near an interface, run the one-material pair terms, which
+    give them the same numbers bit for bit (their neighbours' masses equal theirs). With bodies every particle keeps them (two bodies of one material
     must still push each other apart). The CUDA passes do not mark yet: the mark went in when no GPU could be had
     to measure it there (tests/test_cuda.py checks it where the passes have it).
 

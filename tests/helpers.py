@@ -96,3 +96,14 @@ def dam_break_stats(x: np.ndarray, rho: np.ndarray, scene) -> tuple[float, float
 
     rho0 = scene.materials[scene.fluids[0].material].density
     return front_position(x, scene.particles.radius), float(np.mean(rho) / rho0), float(np.mean(np.abs(rho / rho0 - 1)))
+
+
+def interface_mark_expected(sim) -> np.ndarray:
+    """Brute force over the solver's last neighbour lists: True for each slot whose list holds a particle of
+    another material (what the several-material passes' interface mark, Neighbors.mixed, should say)."""
+    nb, n = sim.solver.neighbors, sim.particle_count
+    count = np.minimum(nb.count.numpy()[:n], nb.index.shape[1])
+    index = nb.index.numpy()[:n]
+    material = sim.solver.particles.material.numpy()[:n]  # slot order, as the lists
+    inside = np.arange(index.shape[1])[None, :] < count[:, None]
+    return (inside & (material[index] != material[:, None])).any(axis=1)

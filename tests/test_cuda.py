@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import pbf_warp as pbf
-from helpers import requires_cuda
+from helpers import interface_mark_expected, requires_cuda
 
 pytestmark = requires_cuda
 
@@ -123,15 +123,11 @@ def test_cuda_several_materials_mark_the_interface_and_agree_with_the_cpu():
         sims[device] = sim
     sim = sims["cuda"]
     assert sim.model.multiphase and sims["cpu"].solver.passes.interface_mark
-    nb, n = sim.solver.neighbors, sim.particle_count
-    count = np.minimum(nb.count.numpy()[:n], nb.index.shape[1])
-    index = nb.index.numpy()[:n]
-    material = sim.solver.particles.material.numpy()[:n]
-    inside = np.arange(index.shape[1])[None, :] < count[:, None]
-    expected = (inside & (material[index] != material[:, None])).any(axis=1)
+    n = sim.particle_count
+    expected = interface_mark_expected(sim)
     assert 0 < expected.sum() < n
     if sim.solver.passes.interface_mark:
-        np.testing.assert_array_equal(nb.mixed.numpy()[:n].astype(bool), expected)
+        np.testing.assert_array_equal(sim.solver.neighbors.mixed.numpy()[:n].astype(bool), expected)
     heights = {}
     for device, s in sims.items():
         x, ids = s.positions(), s.material_ids()

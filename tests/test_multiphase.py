@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import pbf_warp as pbf
+from helpers import interface_mark_expected
 from pbf_warp.scene import scene_from_dict
 
 R = 0.01
@@ -86,13 +87,9 @@ def test_particles_beside_another_material_are_marked():
     sim = pbf.Simulator(pbf.load_scene("oil_water", overrides={"particles.radius": 0.008}), device="cpu")
     sim.step()
     assert sim.solver.passes.interface_mark
-    nb, n = sim.solver.neighbors, sim.particle_count
-    count = np.minimum(nb.count.numpy()[:n], nb.index.shape[1])
-    index = nb.index.numpy()[:n]
-    material = sim.solver.particles.material.numpy()[:n]  # slot order, as the lists
-    inside = np.arange(index.shape[1])[None, :] < count[:, None]
-    expected = (inside & (material[index] != material[:, None])).any(axis=1)
-    marked = nb.mixed.numpy()[:n]
+    n = sim.particle_count
+    expected = interface_mark_expected(sim)
+    marked = sim.solver.neighbors.mixed.numpy()[:n]
     assert set(np.unique(marked)) <= {0, 1}
     np.testing.assert_array_equal(marked.astype(bool), expected)
     assert 0 < expected.sum() < 0.5 * n
