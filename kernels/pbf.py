@@ -11,7 +11,9 @@
 # and writes slot-ordered arrays, so that the particles a group of threads visits, and their neighbours, lie
 # together in memory; commit scatters the results back to particle order. `offset` lets a launch be split into
 # ranges (pbf_warp.launch). Particle volume V_j = m_j / rho_j weights the velocity-field estimates
-# (vorticity, XSPH), so that their coefficients keep their meaning when the resolution changes.
+# (vorticity, XSPH), so that their coefficients keep their meaning when the resolution changes; the two pair
+# exchanges, XSPH and cohesion, take the pair's mean volume V_ij = (V_i + V_j) / 2, so that what i takes from j, j
+# gives to i, and momentum is kept (with V_j alone, a half-cohesive block drifted; tests/test_invariants.py).
 #
 # Several materials share one density solve as in Macklin et al. 2014 ("Unified Particle Physics for Real-Time
 # Applications", Sec. 7.1, fluids of different density): every particle has the lattice's rest volume V and the
@@ -715,9 +717,13 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
 
         * vorticity confinement (Eq. (16)): eta = grad |omega|, N = eta / |eta|, f = eps (N x omega), eps the
           material's coefficient [m/s], f an acceleration [m/s^2];
-        * XSPH viscosity (Eq. (17)): c sum_j V_j (v_j - v_i) W_ij, c the material's coefficient [-];
-        * cohesion (Akinci et al. 2013, Eq. (1)): -dt kappa sum_j V_j C(|x_ij|) x_ij / |x_ij| over neighbours of the
-          same material, kappa the material's coefficient [m/s^2].
+        * XSPH viscosity (Eq. (17)): c sum_j V_ij (v_j - v_i) W_ij, c the material's coefficient [-];
+        * cohesion (Akinci et al. 2013, Eq. (1)): -dt kappa sum_j V_ij C(|x_ij|) x_ij / |x_ij| over neighbours of
+          the same material, kappa the material's coefficient [m/s^2];
+
+        V_ij = (V_i + V_j) / 2, the pair's mean volume (V = m / rho, rho of compute_vorticity): symmetric in i and
+        j, so that both exchanges are equal and opposite within a pair (with V_j alone, a free block with XSPH on
+        lost or gained momentum wherever its density varied, at its surface).
 
         With pair_factors, grad W_ij is the vorticity pass's f_ij x_ij (nb.factor), so this pass must follow it.
 
@@ -732,6 +738,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         vi = v[i]
         wi = omega[i]
         wi_len = omega_vol[i][0]
+        vol_i = omega_vol[i][1]
         mat_i = p.material[i]
         c_i = p.viscosity[mat_i]
         kappa = p.cohesion[mat_i]
@@ -763,7 +770,8 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                 else:
                     g = spiky_grad(d, wp.sqrt(r2), c.h, c.spiky_coef)
                 eta += g * ((wv[0] - wi_len) * vol)
-                vol_w = poly6(r2, c.h2, c.poly6_coef) * vol
+                vol_ij = 0.5 * (vol + vol_i)  # symmetric in i and j, so the pair terms keep momentum
+                vol_w = poly6(r2, c.h2, c.poly6_coef) * vol_ij
                 same = True
                 if wp.static(multiphase):
                     if mixed_i != 0:
@@ -773,7 +781,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                     if kappa > 0.0:
                         r = wp.sqrt(r2)
                         if r > 0.0:
-                            acc -= d * (kappa * vol * cohesion_spline(r, c.h, c.cohesion_coef) / r)
+                            acc -= d * (kappa * vol_ij * cohesion_spline(r, c.h, c.cohesion_coef) / r)
                 else:
                     c_ij = 0.5 * (c_i + p.viscosity[p.material[j]]) * (2.0 * mj / (mi + mj))
                     dv_pair += (v[j] - vi) * (vol_w * c_ij)

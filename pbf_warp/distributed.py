@@ -69,7 +69,7 @@ from .decomposition import Slabs, balanced_bounds, exchange_schedule
 from .distributed_bodies import BodyExchange
 from .kernels import distributed as dk
 from .kernels import guards
-from .model import Model
+from .model import Model, needs_several_materials
 from .mpi_transfer import DistributedError, Transfer, choose_direct, mpi_cuda_setting
 from .scene import Scene, load_scene
 from .simulator import Simulator, resolve_device
@@ -124,8 +124,8 @@ class _RankModel(Model):
             self._rest_centers = np.array([xb[a:a + k].astype(np.float64).mean(0) for a, k in zip(start, count)],
                                           np.float32)
         if multiphase is None:
-            mass = self.particle_mass_of_material()[self.global_particles[2]]
-            multiphase = bool(len(np.unique(mass)) > 1 or self.body_count > 0)
+            material = self.global_particles[2]
+            multiphase = needs_several_materials(material, self.particle_mass_of_material()[material], self.body_count)
         self.multiphase = multiphase
         self.particles.multiphase = 1 if multiphase else 0
         self.particles.corrected = 1 if self.body_count else 0  # as Model: the scene's bodies are the rank's

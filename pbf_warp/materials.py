@@ -30,9 +30,10 @@ class Material:
     vorticity: vorticity-confinement coefficient epsilon [m/s] (Eq. (16)); f = epsilon (N x omega) is an
         acceleration [m/s^2] because omega is [1/s]. 0 disables it.
     cohesion: surface-tension coefficient kappa [m/s^2] (the cohesion term of Akinci et al. 2013, "Versatile
-        surface tension and adhesion for SPH fluids", Eq. (1), per unit mass and with the neighbour's volume in
-        place of its mass): a_i = -kappa sum_j V_j C(|x_ij|) x_ij / |x_ij| over neighbours of the same material,
-        C their spline [1/m^3]. 0 disables it.
+        surface tension and adhesion for SPH fluids", Eq. (1), per unit mass and with the pair's mean volume
+        V_ij = (V_i + V_j) / 2 in place of the neighbour's mass, so that the pair forces are equal and opposite):
+        a_i = -kappa sum_j V_ij C(|x_ij|) x_ij / |x_ij| over neighbours of the same material, C their spline
+        [1/m^3]. 0 disables it.
     surface_tension: sigma [N/m], the physical alternative to cohesion: when set, kappa is derived from it at the
         scene's smoothing radius h (cohesion_for_surface_tension), so the same sigma holds at every resolution.
         Cohesion acts between particles of the same material, so sigma is the material's tension against
@@ -105,9 +106,9 @@ def builtin_material(name: str, **changes) -> Material:
 
 
 # sigma = SURFACE_TENSION_PER_COHESION rho0 kappa h^2 for Akinci et al. 2013's cohesion spline C (kernels/sph.py).
-# The spline is a pair force F(r) = m_i kappa V_j C(r) between particles of number density n = 1/V, i.e. a pair
-# potential phi(r) = -rho0 V^2 kappa int_r^h C. The tension of a flat surface of such a medium (half the work per
-# unit area of parting two half-spaces; Kirkwood & Buff 1949, continuum form) is
+# The spline is a pair force F(r) = m_i kappa V_ij C(r) (V_ij = V inside the medium) between particles of number
+# density n = 1/V, i.e. a pair potential phi(r) = -rho0 V^2 kappa int_r^h C. The tension of a flat surface of such
+# a medium (half the work per unit area of parting two half-spaces; Kirkwood & Buff 1949, continuum form) is
 #   sigma = -(pi n^2 / 2) int_0^h r^3 phi(r) dr = (pi rho0 kappa / 8) int_0^h r^4 C(r) dr   (by parts)
 # and with C's coefficient 32 / (pi h^9) the integral is exactly (21 / 28160) (32 / pi) h^2.
 SURFACE_TENSION_PER_COHESION = 21.0 / 7040.0  # [-]

@@ -75,6 +75,18 @@ def lattice_points(lower, upper, spacing: float) -> np.ndarray:
     return grid.reshape(-1, 3)
 
 
+
+def needs_several_materials(material: np.ndarray, mass: np.ndarray, body_count: int) -> bool:
+    """Whether the particles need the several-material neighbour passes (kernels/pbf.py neighbor_passes(True)):
+    where masses differ (several densities, or rigid bodies) for the mass-weighted solve, and wherever two or more
+    materials share the container, because their per-pair terms differ from the one-material passes' even at one
+    density: cohesion acts within one material only, and s_corr and XSPH take the two materials' mean across an
+    interface. The one-material passes apply the particle's own material to every neighbour, so two fluids of one
+    density, one of them cohesive, pulled on each other one-sidedly: such a block drifted at 0.11 m/s after 0.5 s
+    without gravity (tests/test_multiphase.py). material: each particle's material index; mass [kg] each."""
+    return bool(len(np.unique(mass)) > 1 or body_count > 0 or len(np.unique(material)) > 1)
+
+
 class Model:
     """Static description of a simulation on one device.
 
@@ -142,8 +154,7 @@ class Model:
         self.material_scorr_n = wp.array(scorr[:, 1].astype(np.float32), dtype=float, device=d)
         self.material_scorr_inv_wq = wp.array(scorr[:, 2].astype(np.float32), dtype=float, device=d)
         self.material_scorr_rest = wp.array(scorr[:, 3].astype(np.float32), dtype=float, device=d)
-        # particles of different masses (several densities, or rigid bodies) need the mass-weighted solve's terms
-        self.multiphase = bool(len(np.unique(mass)) > 1 or self.body_count > 0)
+        self.multiphase = needs_several_materials(mat, mass, self.body_count)
 
         particle_body = np.full(self.particle_count, -1, np.int32)
         body_rest = np.zeros((self.particle_count, 3), np.float32)

@@ -50,6 +50,45 @@ def test_density_solve_conserves_linear_momentum():
     assert np.abs(p1 - p0).max() < 1e-5 * scale
 
 
+@pytest.mark.parametrize("viscosity, cohesive", [(0.1, "water"), (0.0, "water"), (0.0, "half")])
+def test_xsph_and_cohesion_conserve_linear_momentum(viscosity, cohesive):
+    # XSPH and cohesion are pair exchanges: what i takes from j, j must give to i. A block without gravity, XSPH or
+    # cohesion on ("water": one cohesive material; "half": its -x half cohesive water, its +x half a fluid of the
+    # same density without cohesion, the several-material passes), kept near the origin of a small box so that
+    # float32 positions resolve its motion. With each neighbour's own volume V_j in the pair terms the XSPH block
+    # changed its momentum here by 5.9e-3 of the scale at c = 0.1 and the cohesive one by 5.3e-2, and the
+    # half-cohesive one took the one-material passes, which cohere across the interface (a larger such block drifted
+    # at 0.11 m/s in 0.5 s)
+    n, c = 8, 0.1
+    half = 0.5 * n * S
+    sticky = {"density": 1000.0, "viscosity": viscosity, "vorticity": 0.0, "cohesion": 0.0 if viscosity else 30.0}
+    fluid = [{"material": "sticky", "lower": [c - half] * 3, "upper": [c + half] * 3}]
+    if cohesive == "half":
+        fluid = [{"material": "sticky", "lower": [c - half] * 3, "upper": [c, c + half, c + half]},
+                 {"material": "dry", "lower": [c, c - half, c - half], "upper": [c + half] * 3}]
+    raw = {
+        "name": "pairs",
+        "simulation": {"fps": 60, "substeps": 4, "iterations": 4, "gravity": [0.0, 0.0, 0.0]},
+        "domain": {"lower": [0.0, 0.0, 0.0], "upper": [2 * c] * 3},
+        "particles": {"radius": R},
+        "materials": {"sticky": sticky, "dry": {"density": 1000.0, "viscosity": viscosity, "vorticity": 0.0}},
+        "fluid": fluid,
+    }
+    sim = pbf.Simulator(scene_from_dict(raw, "pairs"), device="cpu")
+    assert sim.model.multiphase == (cohesive == "half")
+    rng = np.random.default_rng(5)
+    v = rng.normal(0.0, 0.05, size=(sim.particle_count, 3)).astype(np.float32)
+    sim.state.particle_v.assign(v)
+    m = sim.model.particle_mass.numpy().astype(np.float64)
+    p0 = (m[:, None] * v).sum(0)
+    for _ in range(20):
+        sim.step()
+    v1 = sim.velocities().astype(np.float64)
+    scale = (m[:, None] * np.abs(v1)).sum()
+    assert np.abs(v1 - v).max() > 0.01  # the exchanges were at work
+    assert np.abs((m[:, None] * v1).sum(0) - p0).max() < 2e-4 * scale  # 6e-6, 5e-5 and 4e-5 measured
+
+
 def test_block_at_rest_without_gravity_stays_at_rest():
     # vorticity confinement and XSPH on, and strong, so a bug in either shows as drift or clumps
     scene = _free_block(n=8, domain=0.3, materials={"water": {"viscosity": 0.2, "vorticity": 0.5}})
