@@ -29,7 +29,9 @@ def standard_scene(particle_count: int):
     raw = {
         "name": f"bench_{n**3}",
         "description": "standard benchmark block",
-        "simulation": {"fps": 60, "substeps": 4, "iterations": 4},
+        # the substep a quarter of a 60 fps frame at every size, as in every figure so far: the depth rule (Simulator)
+        # would give the deeper cubes more (5 at 64k, 7 at 1M) and so a different workload
+        "simulation": {"fps": 60, "substeps": 4, "iterations": 4, "max_depth_number": 0.0},
         "domain": {"lower": [0.0, 0.0, 0.0], "upper": [2 * side, 1.5 * side, 2 * side]},
         "particles": {"radius": RADIUS},
         "fluid": [{"material": "water", "lower": [0.0, 0.0, 0.0], "upper": [side, side, side]}],

@@ -547,6 +547,9 @@ def _cmd_run(args) -> int:
             h = sim.substep_history
             if h:
                 note = f"substeps per frame {min(h)}-{max(h)} (mean {sum(h) / len(h):.2f}, CFL {scene.simulation.cfl})"
+                if sim.depth_substeps > scene.simulation.substeps:
+                    note += (f"; at least {sim.depth_substeps} for the water's depth "
+                             f"(simulation.max_depth_number {scene.simulation.depth_number_limit:.2f})")
                 if sim.substeps_capped:
                     note += f"; {sim.substeps_capped} frame(s) wanted more than max_substeps"
                 print(note, file=sys.stderr)

@@ -103,8 +103,11 @@ def run_distributed(args) -> int:
         if root and not args.quiet:
             h = sim.substep_history
             if h:
-                print(f"substeps per frame {min(h)}-{max(h)} (mean {sum(h) / len(h):.2f}, CFL {scene.simulation.cfl})",
-                      file=sys.stderr)
+                deep = (f"; at least {sim.depth_substeps} for the water's depth (simulation.max_depth_number "
+                        f"{scene.simulation.depth_number_limit:.2f})" if sim.depth_substeps > scene.simulation.substeps
+                        else "")
+                print(f"substeps per frame {min(h)}-{max(h)} (mean {sum(h) / len(h):.2f}, CFL {scene.simulation.cfl})"
+                      + deep, file=sys.stderr)
             t = sim.export_timings
             print(summary + (f"; stage write {t.write:.2f} s in the writer thread" if t else ""), file=sys.stderr)
         if stop():

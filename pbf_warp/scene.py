@@ -24,6 +24,11 @@ class SceneError(ValueError):
 # parameter objects
 
 
+# the depth number g D dt^2 / r^2 [-] below which 4 iterations hold water at rest, with a margin under the measured
+# edge (3.4-3.6; SimulationParams.depth_number_limit)
+DEPTH_NUMBER_AT_4 = 3.2
+
+
 @dataclass(frozen=True)
 class SimulationParams:
     """Time stepping and the PBF solver.
@@ -46,6 +51,12 @@ class SimulationParams:
     particles could move farther takes more substeps than ``substeps`` (see Simulator: the count is chosen
     from the previous frame's largest speed). max_substeps: the most substeps a frame may take (default
     max(64, substeps)). max_speed: speeds are clamped to this after every substep [m/s]; None: no clamp.
+    max_depth_number: the largest depth number g D dt^2 / r^2 [-] a substep may have, D the depth of the scene's
+    particles along gravity at the start (their extent, plus r at either end) [m], dt the substep [s], r the
+    particle radius [m]: a frame takes at least the substeps that keep it there (see Simulator). A fixed number
+    of Jacobi iterations holds a column of water at rest only while the depth number stays under a limit; above
+    it the corrections at the floor grow from substep to substep and the column blows apart. None: the measured
+    limit with a margin for this many iterations, depth_number_limit; 0: no depth rule.
     """
 
     fps: int = 60
@@ -63,6 +74,16 @@ class SimulationParams:
     cfl: float = 0.4
     max_substeps: int | None = None
     max_speed: float | None = None
+    max_depth_number: float | None = None
+
+    @property
+    def depth_number_limit(self) -> float:
+        """max_depth_number, default DEPTH_NUMBER_AT_4 (iterations / 4)^0.7: benchmarks/deep_column.py's columns
+        at rest (r = 2, 4 and 8 mm; 4, 6 and 8 substeps a frame) held up to a depth number of 3.4 and blew apart from
+        3.6 at 4 iterations, held to 4.8 and blew apart from 5.5 at 6, and held to 5.5 and blew apart from 6.8 at 8."""
+        if self.max_depth_number is not None:
+            return self.max_depth_number
+        return DEPTH_NUMBER_AT_4 * (self.iterations / 4.0) ** 0.7
 
     @property
     def substep_limit(self) -> int:
@@ -344,6 +365,7 @@ def _parse_simulation(c: _Checker, raw: dict) -> SimulationParams:
         max_substeps=_num(c, raw, p, "max_substeps", None, (lambda v: substeps <= v <= MAX_SUBSTEPS,
                           f"in [simulation.substeps, {MAX_SUBSTEPS}] = [{substeps}, {MAX_SUBSTEPS}]"), integer=True),
         max_speed=_num(c, raw, p, "max_speed", None, _positive),
+        max_depth_number=_num(c, raw, p, "max_depth_number", None, _non_negative),
     )
 
 

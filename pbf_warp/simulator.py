@@ -48,6 +48,41 @@ class DivergenceError(RuntimeError):
         self.frame = frame
 
 
+def column_depth(positions: np.ndarray, gravity, radius: float) -> float:
+    """The depth [m] of the deepest column of particles along gravity [m/s^2]: with gravity along an axis, the
+    layers of particles (positions [m], shape [N, 3]; layers 2r apart, r [m]) stacked in each column one lattice
+    spacing 2r wide, times 2r, so that air between a falling drop and a pool does not count (and two blocks whose
+    lattices are offset sideways, which may share a column, count each layer once); otherwise their extent along
+    gravity plus r at either end. 0 without gravity or particles."""
+    g = np.asarray(gravity, np.float64)
+    x = np.asarray(positions, np.float64)
+    if not np.any(g) or len(x) == 0:
+        return 0.0
+    axes = np.flatnonzero(g)
+    if len(axes) == 1:
+        across = [a for a in range(3) if a != axes[0]]
+        cells = np.floor((x - x.min(0)) / (2.0 * radius) + 0.5).astype(np.int64)  # lattice site indices
+        layers = np.unique(cells, axis=0)  # one entry per occupied (column, layer)
+        _, count = np.unique(layers[:, across], axis=0, return_counts=True)
+        return float(count.max()) * 2.0 * radius
+    along = x @ (g / np.linalg.norm(g))
+    return float(along.max() - along.min()) + 2.0 * radius
+
+
+def depth_substeps(positions: np.ndarray, gravity, radius: float, fps: float, limit: float) -> int:
+    """The fewest substeps a frame needs so that the depth number g D dt^2 / r^2 stays at most `limit` [-]
+    (SimulationParams.max_depth_number): D [m] the deepest column of `positions` [m] (column_depth), gravity g
+    [m/s^2], r [m], dt = 1 / (fps n). 1 without a limit (0), gravity or particles. Pressure in PBF builds through
+    each substep's corrections, so the depth that a fixed number of iterations holds up grows with 1 / dt^2: a
+    60-layer column at r = 4 mm (depth number 4.1 at 4 substeps of a 60 fps frame) blew apart at 4 substeps and
+    held at 6 (benchmarks/deep_column.py)."""
+    g = float(np.linalg.norm(gravity))
+    depth = column_depth(positions, gravity, radius)
+    if limit <= 0.0 or depth == 0.0:
+        return 1
+    return max(1, math.ceil(math.sqrt(g * depth / limit) / (radius * fps) * (1.0 - 1e-9)))
+
+
 class Simulator:
     """A scene simulated with PBF on one device.
 
@@ -62,6 +97,11 @@ class Simulator:
     read-back; a frame in which the speed grows much faster than gravity can make it (an impact) runs with the
     count chosen before. ``substep_history`` holds the count of every frame run; ``substeps_capped`` counts the
     frames that needed more than ``max_substeps``.
+
+    **Substeps (depth).** Deep water needs short substeps too: a frame takes at least ``depth_substeps``, the
+    fewest that keep the depth number g D dt^2 / r^2 of the scene's particles (their depth D along gravity at the
+    start) at most ``simulation.max_depth_number`` (:func:`depth_substeps`); with the defaults the bundled scenes
+    keep their 4, and the dam break at r = 2 mm takes 8.
 
     **Guards.** After every substep the speed is clamped to ``simulation.max_speed`` (if set), and a
     device-side flag records any NaN or inf in positions, velocities or the solver's warm-start lambda (also in
@@ -83,7 +123,11 @@ class Simulator:
             wp.load_module(guards, device=self.device)  # before any capture
             self._nonfinite = wp.zeros(1, dtype=int, device=self.device)  # sticky over a frame
             self._speed_max = wp.zeros(1, dtype=float, device=self.device)  # max |v| over a frame's substeps [m/s]
-        self.substeps = self.params.substeps  # substeps the next frame takes
+        # the fewest substeps a frame may take: the scene's, or more for deep water (before max_substeps' cap)
+        p = self.params
+        self.depth_substeps = depth_substeps(self.model.initial_positions, p.gravity, self.model.particle_radius,
+                                             p.fps, p.depth_number_limit)
+        self.substeps = min(max(p.substeps, self.depth_substeps), p.substep_limit)  # substeps the next frame takes
         self.substep_history: list[int] = []  # substeps each frame took
         self.substeps_capped = 0  # frames that wanted more than max_substeps
         self.max_speed = 0.0  # the largest speed of the last frame [m/s]
@@ -152,7 +196,7 @@ class Simulator:
         p = self.params
         reach = p.cfl * self.model.smoothing_radius  # the most a particle may move in one substep [m]
         v = speed + float(np.linalg.norm(p.gravity)) * self.frame_dt
-        wanted = max(p.substeps, int(math.ceil(v * self.frame_dt / reach)))
+        wanted = max(p.substeps, self.depth_substeps, int(math.ceil(v * self.frame_dt / reach)))
         if wanted > p.substep_limit:
             self.substeps_capped += 1
         return min(wanted, p.substep_limit)

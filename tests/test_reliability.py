@@ -324,3 +324,52 @@ def test_an_absurd_lattice_is_refused_before_it_is_built():
     scene = pbf.load_scene("dam_break", overrides={"particles.radius": 1e-5})  # 1.6e13 particles
     with pytest.raises(memory.SceneTooLarge, match="lattice points"):
         pbf.Simulator(scene, device="cpu")
+
+
+# ---------------------------------------------------------------------------------------------- deep water
+
+
+def _column(deep, **simulation):
+    """A column of water 8 x deep x 8 sites at rest (r = 4 mm) in a tank of its own footprint, 4 substeps."""
+    r, w = 0.004, 8 * 0.008
+    raw = {
+        "name": "column",
+        "simulation": {"fps": 60, "substeps": 4, "iterations": 4, **simulation},
+        "domain": {"lower": [0.0, 0.0, 0.0], "upper": [w, 1.5 * deep * 2 * r, w]},
+        "particles": {"radius": r},
+        "fluid": [{"material": "water", "lower": [0.0, 0.0, 0.0], "upper": [w, deep * 2 * r, w]}],
+    }
+    return scene_from_dict(raw, "column")
+
+
+def test_depth_rule_takes_the_substeps_that_hold_deep_water():
+    from pbf_warp.simulator import column_depth, depth_substeps
+
+    # the depth is the deepest column's layers: a ball over a pool counts the ball and the pool, not the air between
+    drop = pbf.Simulator(pbf.load_scene("drop"), device="cpu")
+    assert column_depth(drop.model.initial_positions, (0.0, -9.81, 0.0), 0.004) == pytest.approx(0.160, abs=1e-9)
+    # the fewest n with g D / (fps n)^2 / r^2 <= the limit
+    n = depth_substeps(drop.model.initial_positions, (0.0, -9.81, 0.0), 0.004, 60, 0.5)
+    assert 9.81 * 0.16 / (60 * n) ** 2 / 0.004**2 <= 0.5 < 9.81 * 0.16 / (60 * (n - 1)) ** 2 / 0.004**2
+    # with the defaults the bundled scenes keep their 4 substeps, and the dam break at r = 2 mm (73 layers) takes
+    # the 8 that its validation run was given
+    assert pbf.Simulator(pbf.load_scene("dam_break"), device="cpu").depth_substeps == 4
+    assert drop.depth_substeps <= 4
+    fine = pbf.Simulator(pbf.load_scene("dam_break", overrides={"particles.radius": 0.002}), device="cpu")
+    assert fine.depth_substeps == 8 and fine.substeps == 8
+    # a 60-layer column at rest: at the scene's 4 substeps (the rule off) it blows apart; the rule gives it 6 and it
+    # stays at rest (benchmarks/deep_column.py; every 10 frames: 1.5 m/s rms at frame 10 without the rule)
+    for limit, holds in ((0.0, False), (None, True)):
+        sim = pbf.Simulator(_column(60, **({} if limit is None else {"max_depth_number": limit})), device="cpu")
+        assert sim.substeps == (6 if holds else 4)
+        top, rms = 0.0, 0.0
+        for _ in range(12):
+            sim.step()
+            v = sim.velocities()
+            rms = max(rms, float(np.sqrt((v**2).sum(1).mean())))
+            top = max(top, float(sim.positions()[:, 1].max()))
+        H = 60 * 0.008
+        if holds:
+            assert rms < 0.3 and top < H
+        else:
+            assert rms > 0.5 and top > 1.05 * H
