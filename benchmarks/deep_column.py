@@ -12,7 +12,9 @@ session), r = 4 mm, 4 substeps and 4 iterations: 8 x 40 x 8 stayed below 0.16 m/
 at frame 10 with particles at the lid, 8 x 100 x 8 2.5 m/s, 24 x 72 x 24 2.5 m/s (and 8 x 72 x 8 at r = 2 mm 2.0
 m/s); 8 x 60 x 8 with 8 iterations stayed below 0.16 m/s, and 8 x 100 x 8 with 8 substeps below 0.13 m/s. Without
 vorticity, XSPH, s_corr, the warm start or the Chebyshev acceleration 8 x 60 x 8 still blew up; with warm_start 0.8
-or 0.9 it blew up sooner. See the README's "Known limit: deep water".
+or 0.9 it blew up sooner. The edge is a depth number g D dt^2 / r^2 (D the column's height, dt the substep): see the
+README's "Deep water takes more substeps" and pbf_warp.simulator.depth_substeps, whose count this script's
+max_substeps = substeps caps: the columns here run at the count given.
 """
 
 import sys

@@ -123,7 +123,7 @@ class Neighbors:
     # while its arguments are one-dimensional, and without that lambda and delta p ran 7-10 % slower on the CPU
     factor: wp.array2d(dtype=float)
     # 1 where some entry of the slot's list is of another material, else 0: written by the first lambda pass of a
-    # substep in the passes built with neighbor_passes' interface_mark (the CPU's several-material passes), and read
+    # substep in the passes built with neighbor_passes' interface_mark (the several-material ones), and read
     # by the passes after it, which skip the per-pair material terms of a particle whose neighbours are all of its
     # own material
     mixed: wp.array(dtype=int)
@@ -390,14 +390,16 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     one by Model.multiphase, Model.body_count and the device. Each kernel is a module of its own (module="unique"),
     built with MODULE_OPTIONS.
 
-    interface_mark (several materials without bodies; the CPU's for now): the first lambda pass of a substep
+    interface_mark (several materials without bodies): the first lambda pass of a substep
     (first = 1) also marks in Neighbors.mixed each particle with an entry of another material in its list (within
     h or not), and the passes after it (lambda, delta p from a lambda pass, vorticity, confinement) evaluate the
     per-pair terms between materials (the mass ratio, the mean s_corr and XSPH coefficient, the material compare)
     only for marked particles: the others, all but those near an interface, run the one-material pair terms, which
-    give them the same numbers bit for bit (their neighbours' masses equal theirs). With bodies every particle keeps them (two bodies of one material
-    must still push each other apart). The CUDA passes do not mark yet: the mark went in when no GPU could be had
-    to measure it there (tests/test_cuda.py checks it where the passes have it).
+    give them the same numbers bit for bit (their neighbours' masses equal theirs). With bodies every particle
+    keeps them (two bodies of one material must still push each other apart). On the CPU (64.8k slab of
+    `pbf-warp bench --overhead`, one thread) it took the oil-on-water substep from +9.4 to +5.3 % over bare water;
+    on an H200 (1M slab) from 3.628 to 3.575 ms a substep (bare 3.084; the frame +21.7 -> +20.9 %): little there,
+    where a warp's particles mostly share the mark, but not nothing (tests/test_cuda.py checks it on both).
 
     pair_factors (the CPU's): compute_lambda and compute_vorticity keep each list entry's spiky gradient factor,
     grad W_ij = f_ij x_ij (kernels/sph.py spiky_factor), in Neighbors.factor, and the pass after each at the same
@@ -803,7 +805,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
 
 
 ONE_MATERIAL = neighbor_passes(False)
-SEVERAL_MATERIALS = neighbor_passes(True)  # fluids of several densities, no rigid body
+SEVERAL_MATERIALS = neighbor_passes(True, interface_mark=True)  # several fluids, no rigid body
 WITH_BODIES = neighbor_passes(True, bodies=True)
 # the CPU's: lambda and vorticity keep each pair's gradient factor for the pass after them
 ONE_MATERIAL_CPU = neighbor_passes(False, pair_factors=True)

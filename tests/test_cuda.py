@@ -112,9 +112,9 @@ def test_export_from_cuda_writes_each_frame_as_handed_over(tmp_path, monkeypatch
 
 
 def test_cuda_several_materials_mark_the_interface_and_agree_with_the_cpu():
-    # the several-material passes on CUDA: oil on water moves as on the CPU, and where the passes mark the particles
-    # beside another material (kernels/pbf.py neighbor_passes' interface_mark), the mark is exactly what a
-    # brute-force reading of the lists says (the lists are slot-major there)
+    # the several-material passes on CUDA: oil on water moves as on the CPU, and the particles they mark as beside
+    # another material (kernels/pbf.py neighbor_passes' interface_mark) are exactly those a brute-force reading of
+    # the lists finds (the lists are slot-major there)
     sims = {}
     for device in ("cpu", "cuda"):
         sim = pbf.Simulator(pbf.load_scene("oil_water", overrides={"particles.radius": 0.008}), device=device)
@@ -122,12 +122,11 @@ def test_cuda_several_materials_mark_the_interface_and_agree_with_the_cpu():
             sim.step()
         sims[device] = sim
     sim = sims["cuda"]
-    assert sim.model.multiphase and sims["cpu"].solver.passes.interface_mark
+    assert sim.model.multiphase and sim.solver.passes.interface_mark and sims["cpu"].solver.passes.interface_mark
     n = sim.particle_count
     expected = interface_mark_expected(sim)
     assert 0 < expected.sum() < n
-    if sim.solver.passes.interface_mark:
-        np.testing.assert_array_equal(sim.solver.neighbors.mixed.numpy()[:n].astype(bool), expected)
+    np.testing.assert_array_equal(sim.solver.neighbors.mixed.numpy()[:n].astype(bool), expected)
     heights = {}
     for device, s in sims.items():
         x, ids = s.positions(), s.material_ids()
