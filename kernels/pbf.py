@@ -59,7 +59,13 @@ MODULE_OPTIONS = {"fast_math": True, "enable_backward": False, "default_grid_str
 wp.set_module_options(MODULE_OPTIONS)
 # compute_lambda, compute_delta_and_collide, by neighbor_passes' variant: one material, several, with bodies
 SOLVE_PASS_REGISTERS = {"one": 32, "several": 32, "bodies": 40}
-VELOCITY_PASS_REGISTERS = 40  # compute_vorticity, apply_confinement_and_xsph
+# The velocity passes: compute_vorticity at 40; apply_confinement_and_xsph at 40, but 64 for several materials
+# without bodies, which spilled at 40 (H100, the 1M slab of `pbf-warp bench --overhead` after 3 frames, one pass on
+# the oil-on-water state: 0.469 ms at 40 registers, 0.419 at 48, 0.358 at 64, the one-material pass 0.269; the
+# materials frame 13.69 ms against 14.26, bare 11.67; the several-material vorticity pass at 64 was slower, 0.294
+# against 0.261 ms a substep). The bodies' passes keep 40 (not measured at 64).
+VELOCITY_PASS_REGISTERS = 40  # compute_vorticity
+CONFINEMENT_PASS_REGISTERS = {"one": 40, "several": 64, "bodies": 40}  # apply_confinement_and_xsph, by variant
 # NEIGHBOR_LOOP: the loops over a neighbour list, and over a slot range in build_neighbors, are while loops whose
 # counter steps right after the index is read, not `for k in range(n)`: Warp's C++ range iterator costs the CPU
 # build a sixth of every neighbour pass (benchmarks/pass_anatomy.py, 64k, one thread: lambda 15.7 -> 13.1 ms, delta p
@@ -408,7 +414,9 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     benchmarks/pass_anatomy.py). On CUDA it is left out: the factors take another 4 bytes a list entry (256 B a
     particle, over the 512-byte budget), and there the passes wait on memory latency rather than on arithmetic.
     """
-    solve_registers = SOLVE_PASS_REGISTERS["bodies" if bodies else ("several" if multiphase else "one")]
+    variant = "bodies" if bodies else ("several" if multiphase else "one")
+    solve_registers = SOLVE_PASS_REGISTERS[variant]
+    confinement_registers = CONFINEMENT_PASS_REGISTERS[variant]
     flagged = interface_mark and multiphase and not bodies  # Neighbors.mixed is written and read (see above)
 
     @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=solve_registers)
@@ -700,7 +708,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         omega_vol[i] = wp.vec3(wp.length(w), mi / rho_i, 0.0)
 
 
-    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=VELOCITY_PASS_REGISTERS)
+    @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=confinement_registers)
     def apply_confinement_and_xsph(
         nb: Neighbors,
         x_pred: wp.array(dtype=wp.vec3),
