@@ -80,7 +80,10 @@ def depth_substeps(positions: np.ndarray, gravity, radius: float, fps: float, li
     depth = column_depth(positions, gravity, radius)
     if limit <= 0.0 or depth == 0.0:
         return 1
-    return max(1, math.ceil(math.sqrt(g * depth / limit) / (radius * fps) * (1.0 - 1e-9)))
+    n = math.sqrt(g * depth / limit) / (radius * fps)
+    if not n < 1e9:  # a limit of next to nothing: more than any max_substeps, which caps it
+        return 10**9
+    return max(1, math.ceil(n * (1.0 - 1e-9)))
 
 
 class Simulator:

@@ -78,7 +78,8 @@ extremes = st.sampled_from([0, -1, 2**63 - 1, 10**400, -(10**400), 0.0, -0.0, 5e
 key_names = st.one_of(st.text(max_size=10), st.sampled_from(
     ["simulation", "domain", "particles", "fluid", "colliders", "materials", "rigid", "name", "description",
      "fps", "substeps", "iterations", "radius", "lower", "upper", "center", "shape", "material", "velocity",
-     "cfl", "max_speed", "max_substeps", "smoothing_radius", "friction", "restitution", "density", "kind"]))
+     "cfl", "max_speed", "max_substeps", "max_depth_number", "smoothing_radius", "friction", "restitution",
+     "density", "kind"]))
 
 
 def _paths(node, prefix=()):
