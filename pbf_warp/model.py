@@ -83,7 +83,8 @@ def needs_several_materials(material: np.ndarray, mass: np.ndarray, body_count: 
     density: cohesion acts within one material only, and s_corr and XSPH take the two materials' mean across an
     interface. The one-material passes apply the particle's own material to every neighbour, so two fluids of one
     density, one of them cohesive, pulled on each other one-sidedly: such a block drifted at 0.11 m/s after 0.5 s
-    without gravity (tests/test_multiphase.py). material: each particle's material index; mass [kg] each."""
+    without gravity (tests/test_invariants.py, the half-cohesive block). material: each particle's material index;
+    mass [kg] each."""
     return bool(len(np.unique(mass)) > 1 or body_count > 0 or len(np.unique(material)) > 1)
 
 

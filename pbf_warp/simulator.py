@@ -60,10 +60,12 @@ def column_depth(positions: np.ndarray, gravity, radius: float) -> float:
         return 0.0
     axes = np.flatnonzero(g)
     if len(axes) == 1:
-        across = [a for a in range(3) if a != axes[0]]
+        a, b = [k for k in range(3) if k != axes[0]]
         cells = np.floor((x - x.min(0)) / (2.0 * radius) + 0.5).astype(np.int64)  # lattice site indices
-        layers = np.unique(cells, axis=0)  # one entry per occupied (column, layer)
-        _, count = np.unique(layers[:, across], axis=0, return_counts=True)
+        dims = cells.max(0) + 1
+        column = cells[:, a] * dims[b] + cells[:, b]
+        site = np.unique(column * dims[axes[0]] + cells[:, axes[0]])  # one entry per occupied (column, layer)
+        _, count = np.unique(site // dims[axes[0]], return_counts=True)
         return float(count.max()) * 2.0 * radius
     along = x @ (g / np.linalg.norm(g))
     return float(along.max() - along.min()) + 2.0 * radius
