@@ -129,7 +129,7 @@ class Neighbors:
     # while its arguments are one-dimensional, and without that lambda and delta p ran 7-10 % slower on the CPU
     factor: wp.array2d(dtype=float)
     # 1 where some entry of the slot's list is of another material, else 0: written by the first lambda pass of a
-    # substep in the passes built with neighbor_passes' interface_mark (the several-material ones), and read
+    # substep in the several-material passes without bodies (neighbor_passes' interface mark), and read
     # by the passes after it, which skip the per-pair material terms of a particle whose neighbours are all of its
     # own material
     mixed: wp.array(dtype=int)
@@ -385,7 +385,7 @@ def update_velocity(
     v_out[i] = boundary_velocity(x_pred[i], v, v_arrive, boundary, c.radius, c.contact_margin)
 
 
-def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool = False, interface_mark: bool = False):
+def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool = False):
     """The four passes over the neighbour lists that depend on the particles' masses: compute_lambda,
     compute_delta_and_collide, compute_vorticity and apply_confinement_and_xsph, compiled for one material
     (multiphase False: every particle has the same mass and no body, and the terms between different masses are
@@ -396,11 +396,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     one by Model.multiphase, Model.body_count and the device. Each kernel is a module of its own (module="unique"),
     built with MODULE_OPTIONS.
 
-    interface_mark (several materials without bodies): the first lambda pass of a substep
-    (first = 1) also marks in Neighbors.mixed each particle with an entry of another material in its list (within
-    h or not), and the passes after it (lambda, delta p from a lambda pass, vorticity, confinement) evaluate the
-    per-pair terms between materials (the mass ratio, the mean s_corr and XSPH coefficient, the material compare)
-    only for marked particles: the others, all but those near an interface, run the one-material pair terms, which
+    The interface mark (several materials without bodies; the namespace's interface_mark says whether the passes
+    have it): the first lambda pass of a substep (first = 1) also marks in Neighbors.mixed each particle with an
+    entry of another material in its list (within h or not), and the passes after it (lambda, delta p from a
+    lambda pass, vorticity, confinement) evaluate the per-pair terms between materials (the mass ratio, the mean
+    s_corr and XSPH coefficient, the material compare) only for marked particles: the others, all but those near an interface, run the one-material pair terms, which
     give them the same numbers bit for bit (their neighbours' masses equal theirs). With bodies every particle
     keeps them (two bodies of one material must still push each other apart). On the CPU (64.8k slab of
     `pbf-warp bench --overhead`, one thread) it took the oil-on-water substep from +9.4 to +5.3 % over bare water;
@@ -417,7 +417,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     variant = "bodies" if bodies else ("several" if multiphase else "one")
     solve_registers = SOLVE_PASS_REGISTERS[variant]
     confinement_registers = CONFINEMENT_PASS_REGISTERS[variant]
-    flagged = interface_mark and multiphase and not bodies  # Neighbors.mixed is written and read (see above)
+    flagged = multiphase and not bodies  # Neighbors.mixed is written and read (the interface mark, see above)
 
     @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=solve_registers)
     def compute_lambda(
@@ -813,11 +813,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
 
 
 ONE_MATERIAL = neighbor_passes(False)
-SEVERAL_MATERIALS = neighbor_passes(True, interface_mark=True)  # several fluids, no rigid body
+SEVERAL_MATERIALS = neighbor_passes(True)  # several fluids, no rigid body
 WITH_BODIES = neighbor_passes(True, bodies=True)
 # the CPU's: lambda and vorticity keep each pair's gradient factor for the pass after them
 ONE_MATERIAL_CPU = neighbor_passes(False, pair_factors=True)
-SEVERAL_MATERIALS_CPU = neighbor_passes(True, pair_factors=True, interface_mark=True)
+SEVERAL_MATERIALS_CPU = neighbor_passes(True, pair_factors=True)
 WITH_BODIES_CPU = neighbor_passes(True, pair_factors=True, bodies=True)
 
 

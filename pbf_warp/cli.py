@@ -25,6 +25,18 @@ class _Parser(argparse.ArgumentParser):
         raise BadInput(f"{self.prog}: {message} (see '{self.prog} --help')")
 
 
+def substep_summary(sim) -> str:
+    """The closing line of a run about the substeps its frames took (the CFL and depth rules, max_substeps)."""
+    h, p = sim.substep_history, sim.params
+    note = f"substeps per frame {min(h)}-{max(h)} (mean {sum(h) / len(h):.2f}, CFL {p.cfl})"
+    if sim.depth_substeps > p.substeps:
+        note += (f"; at least {sim.depth_substeps} for the water's depth "
+                 f"(simulation.max_depth_number {p.depth_number_limit:.2f})")
+    if sim.substeps_capped:
+        note += f"; {sim.substeps_capped} frame(s) wanted more than max_substeps"
+    return note
+
+
 def _build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pbf-warp", description="Position Based Fluids in NVIDIA Warp, exported to USD.")
     sub = p.add_subparsers(dest="command", parser_class=_Parser,
@@ -544,15 +556,8 @@ def _cmd_run(args) -> int:
         if every and (sim.frame % every != 0 or sim.frame == 0):
             save(sim)  # where the run ended or was stopped
         if not args.quiet:
-            h = sim.substep_history
-            if h:
-                note = f"substeps per frame {min(h)}-{max(h)} (mean {sum(h) / len(h):.2f}, CFL {scene.simulation.cfl})"
-                if sim.depth_substeps > scene.simulation.substeps:
-                    note += (f"; at least {sim.depth_substeps} for the water's depth "
-                             f"(simulation.max_depth_number {scene.simulation.depth_number_limit:.2f})")
-                if sim.substeps_capped:
-                    note += f"; {sim.substeps_capped} frame(s) wanted more than max_substeps"
-                print(note, file=sys.stderr)
+            if sim.substep_history:
+                print(substep_summary(sim), file=sys.stderr)
         if stop():
             import signal
 

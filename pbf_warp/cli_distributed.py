@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from .cli import (EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, BadInput, _parse_overrides, _resume_target, _StopOnSignals,
-                  check_output_path)
+                  check_output_path, substep_summary)
 
 
 def run_distributed(args) -> int:
@@ -101,13 +101,8 @@ def run_distributed(args) -> int:
             save(sim)  # where the run ended or was stopped
         summary = sim.timing_summary()
         if root and not args.quiet:
-            h = sim.substep_history
-            if h:
-                deep = (f"; at least {sim.depth_substeps} for the water's depth (simulation.max_depth_number "
-                        f"{scene.simulation.depth_number_limit:.2f})" if sim.depth_substeps > scene.simulation.substeps
-                        else "")
-                print(f"substeps per frame {min(h)}-{max(h)} (mean {sum(h) / len(h):.2f}, CFL {scene.simulation.cfl})"
-                      + deep, file=sys.stderr)
+            if sim.substep_history:
+                print(substep_summary(sim), file=sys.stderr)
             t = sim.export_timings
             print(summary + (f"; stage write {t.write:.2f} s in the writer thread" if t else ""), file=sys.stderr)
         if stop():

@@ -72,7 +72,7 @@ from .kernels import guards
 from .model import Model, needs_several_materials
 from .mpi_transfer import DistributedError, Transfer, choose_direct, mpi_cuda_setting
 from .scene import Scene, load_scene
-from .simulator import Simulator, depth_substeps, resolve_device
+from .simulator import Simulator, resolve_device
 from .solver import SolverPBF
 
 # default halo depth in h, chosen by measurement (README): 3 refreshes of x* a substep with 4 iterations; 3 h is the
@@ -124,8 +124,7 @@ class _RankModel(Model):
             self._rest_centers = np.array([xb[a:a + k].astype(np.float64).mean(0) for a, k in zip(start, count)],
                                           np.float32)
         if multiphase is None:
-            material = self.global_particles[2]
-            multiphase = needs_several_materials(material, self.particle_mass_of_material()[material], self.body_count)
+            multiphase = needs_several_materials(self.global_particles[2], self.body_count)
         self.multiphase = multiphase
         self.particles.multiphase = 1 if multiphase else 0
         self.particles.corrected = 1 if self.body_count else 0  # as Model: the scene's bodies are the rank's
@@ -248,9 +247,7 @@ class DistributedSimulator(Simulator):
         self._body_ids = (self.bodies.particle_body(np.arange(self.global_count, dtype=np.int32)) if self.bodies
                           else np.full(self.global_count, -1, np.int32))
         self.model.global_particles = None  # the rank keeps only the material of every particle id
-        # the whole scene's depth (Simulator)
-        self.depth_substeps = depth_substeps(x0, p.gravity, self.model.particle_radius, p.fps, p.depth_number_limit)
-        self.substeps = min(max(p.substeps, self.depth_substeps), p.substep_limit)
+        self._set_depth_floor(x0)  # the whole scene's depth
         self.substep_history: list[int] = []
         self.substeps_capped = 0
         self.max_speed = 0.0

@@ -76,16 +76,16 @@ def lattice_points(lower, upper, spacing: float) -> np.ndarray:
 
 
 
-def needs_several_materials(material: np.ndarray, mass: np.ndarray, body_count: int) -> bool:
+def needs_several_materials(material: np.ndarray, body_count: int) -> bool:
     """Whether the particles need the several-material neighbour passes (kernels/pbf.py neighbor_passes(True)):
-    where masses differ (several densities, or rigid bodies) for the mass-weighted solve, and wherever two or more
-    materials share the container, because their per-pair terms differ from the one-material passes' even at one
-    density: cohesion acts within one material only, and s_corr and XSPH take the two materials' mean across an
-    interface. The one-material passes apply the particle's own material to every neighbour, so two fluids of one
-    density, one of them cohesive, pulled on each other one-sidedly: such a block drifted at 0.11 m/s after 0.5 s
-    without gravity (tests/test_invariants.py, the half-cohesive block). material: each particle's material index;
-    mass [kg] each."""
-    return bool(len(np.unique(mass)) > 1 or body_count > 0 or len(np.unique(material)) > 1)
+    with rigid bodies, and wherever two or more materials share the container: for the mass-weighted solve where
+    their densities differ (a particle's mass is its material's), and even at one density, because their per-pair
+    terms differ from the one-material passes': cohesion acts within one material only, and s_corr and XSPH take
+    the two materials' mean across an interface. The one-material passes apply the particle's own material to
+    every neighbour, so two fluids of one density, one of them cohesive, pulled on each other one-sidedly: such a
+    block drifted at 0.11 m/s after 0.5 s without gravity (tests/test_invariants.py, the half-cohesive block).
+    material: each particle's material index."""
+    return bool(body_count > 0 or len(np.unique(material)) > 1)
 
 
 class Model:
@@ -155,7 +155,7 @@ class Model:
         self.material_scorr_n = wp.array(scorr[:, 1].astype(np.float32), dtype=float, device=d)
         self.material_scorr_inv_wq = wp.array(scorr[:, 2].astype(np.float32), dtype=float, device=d)
         self.material_scorr_rest = wp.array(scorr[:, 3].astype(np.float32), dtype=float, device=d)
-        self.multiphase = needs_several_materials(mat, mass, self.body_count)
+        self.multiphase = needs_several_materials(mat, self.body_count)
 
         particle_body = np.full(self.particle_count, -1, np.int32)
         body_rest = np.zeros((self.particle_count, 3), np.float32)

@@ -128,11 +128,7 @@ class Simulator:
             wp.load_module(guards, device=self.device)  # before any capture
             self._nonfinite = wp.zeros(1, dtype=int, device=self.device)  # sticky over a frame
             self._speed_max = wp.zeros(1, dtype=float, device=self.device)  # max |v| over a frame's substeps [m/s]
-        # the fewest substeps a frame may take: the scene's, or more for deep water (before max_substeps' cap)
-        p = self.params
-        self.depth_substeps = depth_substeps(self.model.initial_positions, p.gravity, self.model.particle_radius,
-                                             p.fps, p.depth_number_limit)
-        self.substeps = min(max(p.substeps, self.depth_substeps), p.substep_limit)  # substeps the next frame takes
+        self._set_depth_floor(self.model.initial_positions)  # sets depth_substeps and the first frame's substeps
         self.substep_history: list[int] = []  # substeps each frame took
         self.substeps_capped = 0  # frames that wanted more than max_substeps
         self.max_speed = 0.0  # the largest speed of the last frame [m/s]
@@ -195,6 +191,15 @@ class Simulator:
         s, n = self.state, self.particle_count
         wp.launch(guards.check_state, n, [s.particle_x, s.particle_v, self.solver.lam_acc],
                   [self._nonfinite, self._speed_max], device=self.device)  # atomics: one plain launch
+
+    def _set_depth_floor(self, positions: np.ndarray):
+        """depth_substeps, the fewest substeps a frame may take for the depth of the scene's particles at
+        `positions` [m] (the whole scene's), and the first frame's count: the scene's, or more for deep water, under
+        max_substeps."""
+        p = self.params
+        self.depth_substeps = depth_substeps(positions, p.gravity, self.model.particle_radius, p.fps,
+                                             p.depth_number_limit)
+        self.substeps = min(max(p.substeps, self.depth_substeps), p.substep_limit)  # substeps the next frame takes
 
     def _next_substeps(self, speed: float) -> int:
         """The CFL substep count for a frame that starts with the largest speed `speed` [m/s]."""

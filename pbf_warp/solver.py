@@ -172,9 +172,9 @@ class SolverPBF:
         # each entry's spiky gradient factor from the lambda (vorticity) pass, for the delta p (confinement) pass after
         # it: the CPU's passes only
         nb.factor = wp.zeros((0, 0) if d.is_cuda else nb.index.shape, dtype=float, device=d)
-        # which particles have a neighbour of another material (the several-material passes, built with
-        # neighbor_passes' interface_mark, mark them in the first lambda pass of a substep); 0 elsewhere, which is
-        # true of one material (4 bytes a particle)
+        # which particles have a neighbour of another material (the several-material passes without bodies mark
+        # them in the first lambda pass of a substep: neighbor_passes' interface mark); 0 elsewhere, which is true
+        # of one material (4 bytes a particle)
         nb.mixed = wp.zeros(n, dtype=int, device=d)
         self.neighbors = nb
 
