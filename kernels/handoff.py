@@ -1,0 +1,90 @@
+# The CPU's split launches (pbf_warp.launch): the threads of a launch take its range in chunks from one shared
+# counter and call the kernel's compiled entry point for each, in native code, so that handing a launch to a
+# worker thread takes neither the GIL nor a wake-up from the operating system. Waking a blocked thread costs this
+# project's 2-core VM 0.1-0.3 ms, some 20 times a substep, and every Python step between a worker's wake-up and its
+# kernel waits for the GIL; a worker that polls a flag in native code sees it within a microsecond. The chunks also
+# balance the threads: one that runs slower (a busy core) takes fewer. CPU only, and x86-64 only (pbf_warp.launch
+# publishes the descriptor with plain stores, which x86-64 keeps in order): nothing here is built for CUDA.
+#
+# The launch descriptor is an int64 array that pbf_warp.launch writes (its D_* constants name the words). A launch
+# is published by writing its words, then the chunk counter (its epoch in the upper 32 bits, the next chunk in the
+# lower), then the epoch word; a thread takes chunk c by a compare-and-swap of the counter from c to c + 1, and only
+# while the counter holds this launch's epoch and c is below the chunk count, so that a thread late to a launch that
+# the others have finished neither runs a chunk of the next one with the previous one's words nor takes one of its
+# chunks away (a fetch-and-add did: the next launch then waited forever for the chunk it had lost).
+
+import warp as wp
+
+_HANDOFF = r"""
+int64_t* d = (int64_t*)desc.data;
+auto pause = []() {
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_ia32_pause();
+#endif
+};
+// run chunks of launch `e` until none is left; the descriptor's words were written before e was published
+auto work = [&](int64_t e, int64_t slot) {
+    typedef void (*entry_t)(void*, void*);
+    const entry_t entry = (entry_t)(size_t)d[1];
+    const int64_t args_size = d[3], offset_pos = d[4], bounds_size = d[6], shape_pos = d[7], size_pos = d[8];
+    const int64_t n = d[9], chunk = d[10], chunks = d[11];
+    alignas(16) unsigned char args[4096];
+    alignas(16) unsigned char bounds[64];
+    if (args_size > (int64_t)sizeof(args) || bounds_size > (int64_t)sizeof(bounds)) return;
+    memcpy(args, (const void*)(size_t)d[2], (size_t)args_size);
+    memcpy(bounds, (const void*)(size_t)d[5], (size_t)bounds_size);
+    const int32_t base = *(int32_t*)(args + offset_pos);
+    for (;;) {
+        // take the next chunk only while the counter is still this launch's: a thread late to a launch that the
+        // others have finished must not advance the next launch's counter (it would skip one of its chunks)
+        int64_t c = __atomic_load_n(&d[12], __ATOMIC_ACQUIRE);
+        int64_t k = c & 0xffffffff;
+        while ((c >> 32) == e && k < chunks &&
+               !__atomic_compare_exchange_n(&d[12], &c, c + 1, false, __ATOMIC_ACQ_REL, __ATOMIC_ACQUIRE))
+            k = c & 0xffffffff;
+        if ((c >> 32) != e || k >= chunks) return;
+        const int64_t first = k * chunk;
+        const int64_t count = (n - first < chunk) ? (n - first) : chunk;
+        *(int32_t*)(args + offset_pos) = base + (int32_t)first;
+        *(uint32_t*)(bounds + shape_pos) = (uint32_t)count;
+        *(size_t*)(bounds + size_pos) = (size_t)count;
+        entry(bounds, args);
+        __atomic_fetch_add(&d[13], (int64_t)1, __ATOMIC_ACQ_REL);
+        __atomic_fetch_add(&d[16 + slot], (int64_t)1, __ATOMIC_RELAXED);  // chunks this thread ran, for diagnostics
+    }
+};
+if (mode == 0) {  // the calling thread: the launch it just published, then wait for the chunks the others took
+    const int64_t e = __atomic_load_n(&d[0], __ATOMIC_ACQUIRE);
+    work(e, 0);
+    const int64_t chunks = d[11];
+    while (__atomic_load_n(&d[13], __ATOMIC_ACQUIRE) < chunks) pause();
+    return e;
+}
+// a worker: serve every launch published after `seen` until `polls` polls find none, or until stopped (-1)
+int64_t idle = 0;
+for (;;) {
+    if (__atomic_load_n(&d[14], __ATOMIC_ACQUIRE) != 0) return -1;
+    const int64_t e = __atomic_load_n(&d[0], __ATOMIC_ACQUIRE);
+    if (e != seen) {
+        work(e, slot);
+        seen = e;
+        idle = 0;
+        continue;
+    }
+    pause();
+    if (++idle >= polls) return seen;
+}
+"""
+
+
+@wp.func_native(_HANDOFF)
+def handoff(desc: wp.array(dtype=wp.int64), mode: int, seen: wp.int64, polls: int, slot: int) -> wp.int64: ...
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def run_split(desc: wp.array(dtype=wp.int64), mode: int, seen: wp.int64, polls: int, slot: int,
+              result: wp.array(dtype=wp.int64)):
+    """mode 0: run chunks of the launch the calling thread published and return once every chunk is done; mode 1:
+    a worker's loop, serving launches until `polls` polls find none after `seen` (result[slot]: the last epoch
+    served, -1 when stopped). Each thread counts the chunks it ran in desc[16 + slot] (slot 0: the calling thread)."""
+    result[slot] = handoff(desc, mode, seen, polls, slot)
