@@ -117,11 +117,13 @@ class _NativeSplit:
         entry, bounds, args = packed
         threads = self.threads + 1
         chunk = max(MIN_CHUNK, -(-n // (threads * CHUNKS_PER_THREAD)))
-        e = self.epoch + 1
+        # the epoch stays below 2^30, so that the counter's upper half holds it (after a wrap a worker whose last
+        # epoch it equals misses one launch: the other threads run it)
+        e = self.epoch % (1 << 30) + 1
         w = self.words
-        w[D_ENTRY:D_COUNTER] = (
-            entry, ctypes.addressof(args), ctypes.sizeof(args), type(args).offset.offset, ctypes.addressof(bounds), ctypes.sizeof(bounds), type(bounds).shape.offset,
-            type(bounds).size.offset, n, chunk, -(-n // chunk))
+        w[D_ENTRY:D_COUNTER] = (entry, ctypes.addressof(args), ctypes.sizeof(args), type(args).offset.offset,
+                                ctypes.addressof(bounds), ctypes.sizeof(bounds), type(bounds).shape.offset,
+                                type(bounds).size.offset, n, chunk, -(-n // chunk))
         w[D_FINISHED] = 0
         w[D_COUNTER] = e << 32
         w[D_EPOCH] = e
