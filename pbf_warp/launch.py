@@ -104,10 +104,11 @@ class _NativeSplit:
             if cmd.block_dim != 1 or len(labels) != len(params) - 1 or labels[len(inputs)] != "offset":
                 return None
             struct = type("Args", (ctypes.Structure,), {"_fields_": list(zip(labels, key[1]))})
-            if ctypes.sizeof(struct) > ARGS_MAX or ctypes.sizeof(params[0]) > 64:
-                return None
+            if ctypes.sizeof(struct) > ARGS_MAX or ctypes.sizeof(params[0]) > 64 or len(params[0].shape) != 1:
+                return None  # (the chunks patch a one-dimensional launch's bounds)
             self.struct_types[key] = struct
-        return ctypes.cast(cmd.hooks.forward, ctypes.c_void_p).value, params[0], struct(*params[1:])
+        entry = ctypes.cast(cmd.hooks.forward, ctypes.c_void_p).value if cmd.hooks.forward else None
+        return None if entry is None else (entry, params[0], struct(*params[1:]))
 
     def run(self, kernel, n: int, inputs: list, outputs: list) -> bool:
         """Run the launch in chunks over every thread; False (nothing run) where it does not fit this path."""
