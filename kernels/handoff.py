@@ -49,8 +49,10 @@ auto work = [&](int64_t e, int64_t slot) {
         *(uint32_t*)(bounds + shape_pos) = (uint32_t)count;
         *(size_t*)(bounds + size_pos) = (size_t)count;
         entry(bounds, args);
+        // the chunks this thread ran (diagnostics), counted before the chunk is marked done, so that a caller that
+        // sees the launch finished sees every count
+        __atomic_fetch_add(&d[16 + slot], (int64_t)1, __ATOMIC_RELAXED);
         __atomic_fetch_add(&d[13], (int64_t)1, __ATOMIC_ACQ_REL);
-        __atomic_fetch_add(&d[16 + slot], (int64_t)1, __ATOMIC_RELAXED);  // chunks this thread ran, for diagnostics
     }
 };
 if (mode == 0) {  // the calling thread: the launch it just published, then wait for the chunks the others took
