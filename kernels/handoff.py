@@ -7,11 +7,16 @@
 # publishes the descriptor with plain stores, which x86-64 keeps in order): nothing here is built for CUDA.
 #
 # The launch descriptor is an int64 array that pbf_warp.launch writes (its D_* constants name the words). A launch
-# is published by writing its words, then the chunk counter (its epoch in the upper 32 bits, the next chunk in the
-# lower), then the epoch word; a thread takes chunk c by a compare-and-swap of the counter from c to c + 1, and only
+# is published by writing the chunk counter first (its epoch in the upper 32 bits, the next chunk in the lower),
+# which closes the last launch's counter to anyone late, then its words, then the epoch word; a thread takes chunk c by a compare-and-swap of the counter from c to c + 1, and only
 # while the counter holds this launch's epoch and c is below the chunk count, so that a thread late to a launch that
 # the others have finished neither runs a chunk of the next one with the previous one's words nor takes one of its
-# chunks away (a fetch-and-add did: the next launch then waited forever for the chunk it had lost).
+# chunks away (a fetch-and-add did: the next launch then waited forever for the chunk it had lost). A thread
+# copies a launch's arguments only once it holds one of its chunks (before that the launch may have ended and its
+# argument structs been freed), and the words it read before are then the launch's own: they are rewritten only
+# after the launch has ended, which it cannot before that chunk has. (With the words written before the counter, a
+# worker late from an earlier launch took chunks of the next one, whose words it read, while the counter still
+# held the earlier epoch: chunks ran twice and a launch returned before one of them had finished.)
 
 import warp as wp
 
@@ -31,9 +36,8 @@ auto work = [&](int64_t e, int64_t slot) {
     alignas(16) unsigned char args[4096];
     alignas(16) unsigned char bounds[64];
     if (args_size > (int64_t)sizeof(args) || bounds_size > (int64_t)sizeof(bounds)) return;
-    memcpy(args, (const void*)(size_t)d[2], (size_t)args_size);
-    memcpy(bounds, (const void*)(size_t)d[5], (size_t)bounds_size);
-    const int32_t base = *(int32_t*)(args + offset_pos);
+    bool copied = false;  // the launch's arguments, copied once this thread holds one of its chunks
+    int32_t base = 0;
     for (;;) {
         // take the next chunk only while the counter is still this launch's: a thread late to a launch that the
         // others have finished must not advance the next launch's counter (it would skip one of its chunks)
@@ -43,6 +47,12 @@ auto work = [&](int64_t e, int64_t slot) {
                !__atomic_compare_exchange_n(&d[12], &c, c + 1, false, __ATOMIC_ACQ_REL, __ATOMIC_ACQUIRE))
             k = c & 0xffffffff;
         if ((c >> 32) != e || k >= chunks) return;
+        if (!copied) {  // only now: the launch cannot end before this chunk does, so its structs are still there
+            memcpy(args, (const void*)(size_t)d[2], (size_t)args_size);
+            memcpy(bounds, (const void*)(size_t)d[5], (size_t)bounds_size);
+            base = *(int32_t*)(args + offset_pos);
+            copied = true;
+        }
         const int64_t first = k * chunk;
         const int64_t count = (n - first < chunk) ? (n - first) : chunk;
         *(int32_t*)(args + offset_pos) = base + (int32_t)first;

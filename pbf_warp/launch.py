@@ -111,7 +111,10 @@ class _NativeSplit:
         return None if entry is None else (entry, params[0], struct(*params[1:]))
 
     def run(self, kernel, n: int, inputs: list, outputs: list) -> bool:
-        """Run the launch in chunks over every thread; False (nothing run) where it does not fit this path."""
+        """Run the launch in chunks over every thread; False (nothing run) where it does not fit this path, e.g.
+        under a wp.Tape or a CPU graph capture (which record wp.launch's own launches only)."""
+        if _recording(self.device):
+            return False
         packed = self._pack(kernel, n, inputs, outputs)
         if packed is None:
             return False
@@ -122,17 +125,24 @@ class _NativeSplit:
         # epoch it equals misses one launch: the other threads run it)
         e = self.epoch % (1 << 30) + 1
         w = self.words
+        # the counter first: a worker still in the last launch can no longer take a chunk (kernels/handoff.py)
+        w[D_COUNTER] = e << 32
         w[D_ENTRY:D_COUNTER] = (entry, ctypes.addressof(args), ctypes.sizeof(args), type(args).offset.offset,
                                 ctypes.addressof(bounds), ctypes.sizeof(bounds), type(bounds).shape.offset,
                                 type(bounds).size.offset, n, chunk, -(-n // chunk))
         w[D_FINISHED] = 0
-        w[D_COUNTER] = e << 32
         w[D_EPOCH] = e
         self.epoch = e
-        if self.state["sleeping"]:
-            with self.cond:
-                self.cond.notify_all()
-        self.main.launch()  # returns once every chunk is done, whoever ran it
+        done = False
+        try:
+            if self.state["sleeping"]:
+                with self.cond:
+                    self.cond.notify_all()
+            self.main.launch()  # returns once every chunk is done, whoever ran it
+            done = True
+        finally:
+            if not done:  # interrupted (Ctrl-C) after publishing: still finish the launch before its structs go
+                self.main.launch()
         return True
 
     def close(self):
@@ -158,10 +168,20 @@ def _serve(kernel, desc, result, words, cond, state, slot, device):
             state["sleeping"] -= 1
 
 
+def _recording(device) -> bool:
+    """Whether Warp records this device's launches now (a wp.Tape, or a CPU graph capture in warp-lang 1.19)."""
+    from warp._src import context
+
+    capture = getattr(context, "_get_apic_capture_for_device", None)
+    return getattr(context.runtime, "tape", None) is not None or (capture is not None and capture(device) is not None)
+
+
 def _stop(words, cond, workers):
     words[D_STOP] = 1
     with cond:
         cond.notify_all()
+    if threading.current_thread() in workers:
+        return  # the garbage collector ran this on a worker (perhaps inside its `with cond`): the daemons end alone
     for t in workers:
         t.join()
 
@@ -174,6 +194,7 @@ class Launcher:
         self.workers = 1 if self.device.is_cuda else (workers or default_cpu_workers())
         self._pool = None
         self._native = None
+        self._pid = os.getpid()
         if self.workers > 1:
             self._pool = ThreadPoolExecutor(self.workers - 1, thread_name_prefix="pbf-warp")
             # polling threads need a core each: with more workers than cores, the pool's blocking threads
@@ -181,7 +202,8 @@ class Launcher:
                 self._native = _NativeSplit(self.device, self.workers - 1)
 
     def __call__(self, kernel, n: int, inputs: list, outputs: list):
-        if self._pool is None or n < MIN_SPLIT:
+        # a forked child has none of its parent's threads: one launch on this one
+        if self._pool is None or n < MIN_SPLIT or os.getpid() != self._pid:
             wp.launch(kernel, n, [*inputs, 0], outputs, device=self.device)
             return
         if self._native is not None and self._native.run(kernel, n, inputs, outputs):

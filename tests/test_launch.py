@@ -104,26 +104,36 @@ def test_worker_threads_stop_when_the_launcher_goes():
     assert not any(t.name.startswith("pbf-warp-") and t in workers for t in threading.enumerate())
 
 
+@wp.kernel
+def increment(offset: int, out: wp.array(dtype=int)):  # not idempotent: a chunk run twice shows
+    i = wp.tid() + offset
+    out[i] = out[i] + 1
+
+
 @native
 def test_native_split_survives_many_quick_launches():
     # thousands of small launches back to back, so that the worker is often late to a launch the calling thread
-    # has already finished: every chunk of every launch still runs once (a late worker once took a chunk of the
-    # next launch away, and that launch waited forever)
-    sizes = [MIN_SPLIT, 3 * MIN_SPLIT + 5, 20_000]
-    inputs = {n: _inputs(n) for n in sizes}
+    # has already finished: every chunk of every launch still runs exactly once (a late worker once took a chunk of
+    # the next launch away, and that launch waited forever; another ordering let it run chunks of the next launch
+    # twice), and no launch returns before its chunks are done
+    sizes = [MIN_SPLIT, 20_000]
     launch = Launcher("cpu", 2)
-    outs = {n: wp.zeros(n, dtype=float, device="cpu") for n in sizes}
+    outs = {n: wp.zeros(n, dtype=int, device="cpu") for n in sizes}
+    chunks = {n: -(-n // max(512, -(-n // 16))) for n in sizes}
     failure = []
+    rounds = 3000
 
     def hammer():
         try:
-            for k in range(3000):
-                n = sizes[k % 3]
-                x, c = inputs[n]
-                launch(affine, n, [x, c, k], [outs[n]])
-                if k >= 2997:
-                    want = c.a * x.numpy() + c.table.numpy()[np.arange(n) % 3] + np.float32(k)
-                    np.testing.assert_allclose(outs[n].numpy(), want, rtol=1e-6)
+            before = launch._native.chunks_run()
+            for k in range(rounds):
+                for n in sizes:
+                    launch(increment, n, [], [outs[n]])
+                if k % 500 == 499:
+                    for n in sizes:
+                        np.testing.assert_array_equal(outs[n].numpy(), k + 1)
+            ran = launch._native.chunks_run() - before
+            assert ran.sum() == rounds * sum(chunks.values()), (ran, rounds * sum(chunks.values()))
         except Exception as e:  # reported below
             failure.append(e)
 
@@ -132,4 +142,32 @@ def test_native_split_survives_many_quick_launches():
     t.join(timeout=120.0)
     assert not t.is_alive(), "a split launch never finished"
     assert not failure, failure
+    launch.close()
+
+
+def test_a_forked_child_launches_on_its_own_thread():
+    # a forked child has none of its parent's worker threads: its launches run whole on the calling thread
+    import os
+
+    n = 5000
+    x, c = _inputs(n)
+    launch = Launcher("cpu", 2)
+    launch(affine, n, [x, c, 1], [wp.zeros(n, dtype=float, device="cpu")])  # the parent's threads are up
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: a split launch must finish and give the one-launch numbers
+        ok = 0
+        try:
+            got = wp.zeros(n, dtype=float, device="cpu")
+            launch(affine, n, [x, c, 3], [got])
+            want = wp.zeros(n, dtype=float, device="cpu")
+            wp.launch(affine, n, [x, c, 3, 0], [want], device="cpu")
+            ok = int(np.array_equal(got.numpy(), want.numpy()))
+        finally:
+            os.write(write, bytes([ok]))
+            os._exit(0)
+    os.close(write)
+    answer = os.read(read, 1)
+    os.waitpid(pid, 0)
+    assert answer == b"\x01"
     launch.close()
