@@ -26,6 +26,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import warp as wp
 
+from .kernels.handoff import (ARGS_MAX, BOUNDS_MAX, D_CHUNK, D_CHUNKS, D_COUNTER, D_COUNTS, D_ENTRY, D_EPOCH,
+                              D_FINISHED, D_N, D_STOP, run_split)
+
 # below this many threads a launch is not split: the pool's overhead would exceed the gain
 MIN_SPLIT = 2048
 # the native split's chunks: about this many a thread (more balance the threads better; each costs a few
@@ -35,10 +38,6 @@ MIN_CHUNK = 512
 # how long a worker polls for the next launch before it blocks: polls of a pause instruction (about 40-140 cycles
 # each, so 1-5 ms); between the launches of a substep it never blocks, after the last one it stops spinning soon
 WORKER_POLLS = 40000
-# the descriptor's words (kernels/handoff.py)
-D_EPOCH, D_ENTRY, D_ARGS, D_ARGS_SIZE, D_OFFSET_POS, D_BOUNDS, D_BOUNDS_SIZE, D_SHAPE_POS, D_SIZE_POS = range(9)
-D_N, D_CHUNK, D_CHUNKS, D_COUNTER, D_FINISHED, D_STOP = range(9, 15)
-ARGS_MAX = 4096  # bytes of a kernel's packed arguments that the native split copies (kernels/handoff.py)
 
 
 def default_cpu_workers() -> int:
@@ -66,22 +65,20 @@ class _NativeSplit:
     """The calling thread and `threads` polling workers running chunks of one launch (kernels/handoff.py)."""
 
     def __init__(self, device, threads: int):
-        from .kernels import handoff
-
         self.device = device
-        self.desc = wp.zeros(16 + threads + 1, dtype=wp.int64, device=device)
+        self.desc = wp.zeros(D_COUNTS + threads + 1, dtype=wp.int64, device=device)
         self.result = wp.zeros(threads + 1, dtype=wp.int64, device=device)
         self.words = self.desc.numpy()  # the same memory
         self.epoch = 0
         self.threads = threads
         self.struct_types = {}  # (kernel, argument types) -> the ctypes struct of its packed arguments
-        handoff.run_split.module.load(device, block_dim=1)
-        self.main = wp.launch(handoff.run_split, 1, [self.desc, 0, 0, 0, 0], [self.result], device=device,
+        run_split.module.load(device, block_dim=1)
+        self.main = wp.launch(run_split, 1, [self.desc, 0, 0, 0, 0], [self.result], device=device,
                               record_cmd=True)
         self.state = {"sleeping": 0}
         self.cond = threading.Condition()
         self.workers = [threading.Thread(target=_serve, daemon=True, name=f"pbf-warp-{w}",
-                                         args=(handoff.run_split, self.desc, self.result, self.words, self.cond,
+                                         args=(run_split, self.desc, self.result, self.words, self.cond,
                                                self.state, w + 1, device))
                         for w in range(threads)]
         for t in self.workers:
@@ -90,7 +87,7 @@ class _NativeSplit:
 
     def chunks_run(self) -> np.ndarray:
         """How many chunks each thread has run so far (the calling thread first)."""
-        return self.words[16:].copy()
+        return self.words[D_COUNTS:].copy()
 
     def _pack(self, kernel, n: int, inputs: list, outputs: list):
         """The launch packed as Warp packs a CPU launch (warp's Launch and invoke): the entry point's address, the
@@ -104,7 +101,7 @@ class _NativeSplit:
             if cmd.block_dim != 1 or len(labels) != len(params) - 1 or labels[len(inputs)] != "offset":
                 return None
             struct = type("Args", (ctypes.Structure,), {"_fields_": list(zip(labels, key[1]))})
-            if ctypes.sizeof(struct) > ARGS_MAX or ctypes.sizeof(params[0]) > 64 or len(params[0].shape) != 1:
+            if ctypes.sizeof(struct) > ARGS_MAX or ctypes.sizeof(params[0]) > BOUNDS_MAX or len(params[0].shape) != 1:
                 return None  # (the chunks patch a one-dimensional launch's bounds)
             self.struct_types[key] = struct
         entry = ctypes.cast(cmd.hooks.forward, ctypes.c_void_p).value if cmd.hooks.forward else None
@@ -127,9 +124,10 @@ class _NativeSplit:
         w = self.words
         # the counter first: a worker still in the last launch can no longer take a chunk (kernels/handoff.py)
         w[D_COUNTER] = e << 32
-        w[D_ENTRY:D_COUNTER] = (entry, ctypes.addressof(args), ctypes.sizeof(args), type(args).offset.offset,
+        w[D_ENTRY:D_N] = (entry, ctypes.addressof(args), ctypes.sizeof(args), type(args).offset.offset,
                                 ctypes.addressof(bounds), ctypes.sizeof(bounds), type(bounds).shape.offset,
-                                type(bounds).size.offset, n, chunk, -(-n // chunk))
+                                type(bounds).size.offset)
+        w[D_N], w[D_CHUNK], w[D_CHUNKS] = n, chunk, -(-n // chunk)
         w[D_FINISHED] = 0
         w[D_EPOCH] = e
         self.epoch = e
