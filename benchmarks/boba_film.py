@@ -33,13 +33,14 @@ sim = pbf.Simulator(pool(ball, n=n, depth=depth, materials={"boba": {"density": 
 for _ in range(frames):
     sim.step()
 s = sim.solver
-rho_a, lam_a, acc_a = wp.zeros_like(s.density_solve), wp.zeros_like(s.lam), wp.zeros_like(s.lam)
+vol_a, lam_a, acc_a = wp.zeros_like(s.volume_solve), wp.zeros_like(s.lam), wp.zeros_like(s.lam)
 wp.launch(s.passes.compute_lambda, sim.particle_count,
           [s.neighbors, s.x_pred, s.particles, sim.model.boundary, s.constants, 1, 0],
-          [rho_a, lam_a, acc_a, wp.zeros_like(s.x_pred)],
+          [vol_a, lam_a, acc_a, wp.zeros_like(s.x_pred), wp.zeros_like(s.lam)],
           device=sim.model.device)
-x, rho = s.x_pred.numpy(), rho_a.numpy()
+x = s.x_pred.numpy()
 mass, body = s.particles.mass.numpy(), s.particles.body.numpy()
+rho = mass / vol_a.numpy()  # the lambda pass writes V = m / rho
 P = lam_a.numpy() * mass
 h, count, index = s.constants.h, s.neighbors.count.numpy(), s.neighbors.index.numpy()
 b = np.where(body >= 0)[0]

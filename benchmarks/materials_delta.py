@@ -25,7 +25,7 @@ for target in (3, 80):
             s._predict(st, c.dt); s._find_neighbors(st); s._warm_start(); s._lambda(0)
             def delta(scale):
                 wp.launch(s.passes.compute_delta_and_collide, m.particle_count,
-                          [s.neighbors, s.x_start, s.x_pred, s.lam, s.wall_grad, s.particles, m.boundary, c, scale, 1, 0],
+                          [s.neighbors, s.x_start, s.x_pred, s.lam, s.lam_mass, s.wall_grad, s.particles, m.boundary, c, scale, 1, 0],
                           [s.x_iter], device=dev)
             res = {}
             for scale in (1.0, 0.0):

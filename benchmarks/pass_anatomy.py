@@ -248,7 +248,9 @@ def main():
     x4 = wp.zeros(n, dtype=wp.vec4, device=dev)  # (x*, lambda) packed, for the vec4 variants
     wp.launch(pack_vec4, n, [s.x_pred, s.lam, 0], [x4], device=dev)
     several = K.SEVERAL_MATERIALS if dev.is_cuda else K.SEVERAL_MATERIALS_CPU
-    s.neighbors.mixed.fill_(1)  # lambda[several]: every particle evaluates the terms between materials
+    s.neighbors.mixed.fill_(1)
+    # lambda[several]: every particle evaluates the terms between materials
+    lam_mass = wp.zeros(n, dtype=float, device=dev)  # and writes m lambda (the solver's is empty for one material)
     passes = {
         "count": (loop_count, [s.neighbors], [out]),
         "gather": (loop_gather, [s.neighbors, s.x_pred], [out]),
@@ -256,10 +258,11 @@ def main():
         "gradient": (loop_gradient, [s.neighbors, s.x_pred, c], [out]),
         "boundary": (boundary_only, [s.x_pred, m.boundary, c], [out]),
         "lambda": (s.passes.compute_lambda, [s.neighbors, s.x_pred, s.particles, m.boundary, c, 0],
-                   [s.density_solve, s.lam, s.lam_acc_s, wall]),
+                   [s.volume_solve, s.lam, s.lam_acc_s, wall, s.lam_mass]),
         "lambda[several]": (several.compute_lambda, [s.neighbors, s.x_pred, s.particles, m.boundary, c, 0],
-                            [s.density_solve, s.lam, s.lam_acc_s, wall]),
-        "delta": (s.passes.compute_delta_and_collide, [s.neighbors, s.x_start, s.x_pred, s.lam, wall, s.particles,
+                            [s.volume_solve, s.lam, s.lam_acc_s, wall, lam_mass]),
+        "delta": (s.passes.compute_delta_and_collide, [s.neighbors, s.x_start, s.x_pred, s.lam, s.lam_mass, wall,
+                                                       s.particles,
                                                        m.boundary, c, 1.0, 1], [s.x_iter]),
     }
     if not dev.is_cuda:  # the CPU's passes keep lambda's pair factors for delta p; these two do not
@@ -304,7 +307,7 @@ def main():
         "sort_by_cell": lambda: s.launch(K.sort_by_cell, n, [s.cells.point_id, s.x_grid, sim.state.particle_x,
                                                             sim.state.particle_v, s.lam_acc, s.warm_start,
                                                             m.particle_mass, m.particle_material, m.particle_body],
-                                         [s.slot_of, s.x_pred, s.x_start, s.v_b, s.lam, s.particles.mass,
+                                         [s.slot_of, s.x_pred, s.x_start, s.v_b, s.lam, s.lam_mass, s.particles.mass,
                                           s.particles.material, s.particles.body]),
         "build_neighbors": lambda: s.launch(K.build_neighbors, n, [s.cells.grid, s.x_pred, c, int(not dev.is_cuda)],
                                             [s.neighbors.count, s.neighbors.index]),

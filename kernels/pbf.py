@@ -187,6 +187,7 @@ def sort_by_cell(
     x_s: wp.array(dtype=wp.vec3),
     v_s: wp.array(dtype=wp.vec3),
     lam_s: wp.array(dtype=float),
+    lam_mass_s: wp.array(dtype=float),
     mass_s: wp.array(dtype=float),
     material_s: wp.array(dtype=int),
     body_s: wp.array(dtype=int),
@@ -196,7 +197,8 @@ def sort_by_cell(
     x_grid is x*, on which the grid was built; x and v are the positions and velocities at the start of the
     substep, mass / material / body the particle's constants. lam_acc is the last substep's summed lambda,
     already averaged over the neighbourhood (compute_vorticity); beta times it is this substep's warm-start
-    lambda (beta = 0 without a warm start).
+    lambda (beta = 0 without a warm start). lam_mass_s, where it is not empty (several materials), receives that
+    lambda times the particle's mass, which the several-material delta p reads (see compute_lambda's lam_mass).
     """
     s = wp.tid() + offset
     i = point_id[s]
@@ -204,8 +206,12 @@ def sort_by_cell(
     x_pred_s[s] = x_grid[i]
     x_s[s] = x[i]
     v_s[s] = v[i]
-    lam_s[s] = beta * lam_acc[i]
-    mass_s[s] = mass[i]
+    lam_i = beta * lam_acc[i]
+    mi = mass[i]
+    lam_s[s] = lam_i
+    if lam_mass_s.shape[0] > 0:
+        lam_mass_s[s] = lam_i * mi
+    mass_s[s] = mi
     material_s[s] = material[i]
     body_s[s] = body[i]
 
@@ -399,9 +405,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     The interface mark (several materials without bodies; the namespace's interface_mark says whether the passes
     have it): the first lambda pass of a substep (first = 1) also marks in Neighbors.mixed each particle with an
     entry of another material in its list (within h or not), and the passes after it (lambda, delta p from a
-    lambda pass, vorticity, confinement) evaluate the per-pair terms between materials (the mass ratio, the mean
-    s_corr and XSPH coefficient, the material compare) only for marked particles: the others, all but those near an interface, run the one-material pair terms, which
-    give them the same numbers bit for bit (their neighbours' masses equal theirs). With bodies every particle
+    lambda pass, confinement) evaluate the per-pair terms between materials (lambda's mass ratio, the mean s_corr
+    and XSPH coefficient, the material compare) only for marked particles: the others, all but those near an
+    interface, skip them, which gives them the same numbers bit for bit (their neighbours' materials equal theirs).
+    Delta p and vorticity read no neighbour's mass at all: the several-material passes keep m lambda per particle
+    (compute_lambda's lam_mass and lam_acc), and lambda writes V = m / rho for vorticity's V_j. With bodies every particle
     keeps them (two bodies of one material must still push each other apart). On the CPU (64.8k slab of
     `pbf-warp bench --overhead`, one thread) it took the oil-on-water substep from +9.4 to +5.3 % over bare water;
     on an H200 (1M slab) from 3.628 to 3.575 ms a substep (bare 3.084; the frame +21.7 -> +20.9 %): little there,
@@ -429,10 +437,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         first: int,
         offset: int,
         # outputs
-        density: wp.array(dtype=float),
+        volume: wp.array(dtype=float),
         lam: wp.array(dtype=float),
         lam_acc: wp.array(dtype=float),
         wall_grad: wp.array(dtype=wp.vec3),
+        lam_mass: wp.array(dtype=float),
     ):
         """Density (Eq. (2), poly6, plus the boundary term) and lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps) (Eq. (11)).
 
@@ -441,10 +450,14 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         particle of another mass, rho_i takes m_i W_ij (Solenthaler & Pajarola 2008, Eq. (5)), grad_j C_i = -V grad W_ij
         and its square is weighted by m_i / m_j (Macklin et al. 2014, Eq. (2), relative to m_i): see the header.
 
-        lam_acc sums the lambdas of the substep, warm pass included: on the first iteration (first = 1) lam still
-        holds the warm-start lambda (gathered by sort_by_cell), which the sum starts from. Its neighbourhood
-        average (compute_vorticity) is what the next substep's warm start reads. With pair_factors, nb.factor[i, k]
-        receives f_ik of list entry k (0 beyond h), for the delta p pass.
+        volume_i = m_i / rho_i [m^3], the particle's volume at this density, is what compute_vorticity reads of each
+        neighbour (V_j, no division per pair there). lam_acc sums the lambdas of the substep, warm pass included:
+        on the first iteration (first = 1) lam still holds the warm-start lambda (gathered by sort_by_cell), which
+        the sum starts from; compiled for several materials it sums m_i lambda_i instead [kg m^2], from lam_mass.
+        Its neighbourhood average (compute_vorticity) is what the next substep's warm start reads. With
+        pair_factors, nb.factor[i, k] receives f_ik of list entry k (0 beyond h), for the delta p pass. Compiled
+        for several materials it also writes lam_mass_i = m_i lambda_i [kg m^2], which delta p reads of each neighbour instead of its mass and
+        lambda (unused, and may be empty, for one material).
         """
         i = wp.tid() + offset
         xi = x_pred[i]
@@ -496,13 +509,20 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         rho += rho0 * phi
         grad_i += gphi
         constraint = wp.max(rho / rho0 - 1.0, 0.0)
-        density[i] = rho
+        volume[i] = mi / rho
         lam_new = -constraint / (sum_grad2 + wp.dot(grad_i, grad_i) + c.relaxation)
         acc = lam_acc[i]
-        if first != 0:
-            acc = lam[i]
+        if wp.static(multiphase):  # in mass units (m lambda): see compute_delta_and_collide and compute_vorticity
+            if first != 0:
+                acc = lam_mass[i]  # the warm-start lambda times m_i (sort_by_cell)
+            lam_new_m = lam_new * mi
+            lam_mass[i] = lam_new_m
+            lam_acc[i] = acc + lam_new_m
+        else:
+            if first != 0:
+                acc = lam[i]
+            lam_acc[i] = acc + lam_new
         lam[i] = lam_new
-        lam_acc[i] = acc + lam_new
         wall_grad[i] = gphi  # the boundary term's gradient at x*_i, which the delta p pass after this one reuses
 
 
@@ -512,6 +532,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         x: wp.array(dtype=wp.vec3),
         x_pred: wp.array(dtype=wp.vec3),
         lam: wp.array(dtype=float),
+        lam_mass: wp.array(dtype=float),
         wall_grad: wp.array(dtype=wp.vec3),
         p: Particles,
         boundary: Boundary,
@@ -536,7 +557,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
 
         Between particles of different masses the correction is mass weighted (Macklin et al. 2014, Eq. (2)):
         Delta p_i = sum_j V (lambda_i + (m_j / m_i) lambda_j + 2 m_j / (m_i + m_j) s_corr) grad W_ij, which keeps
-        sum_i m_i Delta p_i = 0; s_corr between two materials is the mean of theirs. Particles of two different rigid
+        sum_i m_i Delta p_i = 0; s_corr between two materials is the mean of theirs. With V = m_i / rho0_i this
+        pass sums it as (1 / rho0_i) sum_j (m_i lambda_i + m_j lambda_j + 2 m_i m_j / (m_i + m_j) s_corr) grad W_ij,
+        with m_j lambda_j read from lam_mass (compute_lambda, or sort_by_cell for the warm pass): the pair loop reads
+        no mass and takes no branch on it, and only a pair closer than 2r across an interface reads the other's
+        material and mass (for s_corr). For one material lam_mass is not read. Particles of two different rigid
         bodies closer than 2r are also pushed apart, in proportion to the other's mass (a contact constraint,
         Macklin et al. 2014, Sec. 5.1), so that bodies collide with each other as well as through the density.
         Where Particles.corrected is set (scenes with rigid bodies), grad W_ij in these pair terms is the
@@ -548,14 +573,19 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         mat_i = p.material[i]
         rho0 = p.rest_density[mat_i]
         mi = p.mass[i]
-        k_i = p.scorr_k[mat_i]
+        k_i = p.scorr_k[mat_i] * scorr_scale
         n_i = p.scorr_n[mat_i]
         inv_wq_i = p.scorr_inv_wq[mat_i]
         rest_i = p.scorr_rest[mat_i]
         body_i = p.body[i]
         contact = 2.0 * c.radius
-        vol = mi / rho0
-        dp = wp.vec3(0.0)  # the pressure pair sum without the factor m_i / rho0_i, applied once after the loop
+        scale = mi / rho0  # V: the pair sum's factor, applied once after the loop
+        lam_pair = lam_i  # the particle's own share of each pair term
+        if wp.static(multiphase):  # the pair terms in mass units (see above)
+            scale = 1.0 / rho0
+            lam_pair = lam_mass[i]
+            k_i = k_i * mi
+        dp = wp.vec3(0.0)  # the pressure pair sum, without the factor scale
         dp_contact = wp.vec3(0.0)  # the bodies' contact pushes [m]
         L_i = wp.identity(n=3, dtype=float)
         if wp.static(bodies):
@@ -574,18 +604,19 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
             r2 = wp.dot(d, d)
             if r2 < c.h2:
                 # s_corr is nonzero only where W_ij > W(2r), i.e. closer than the rest spacing 2r, whatever the
-                # material's k, n and dq: most pairs skip the power
+                # material's k, n and dq: most pairs skip the power (and the warm pass, scorr_scale 0, all of them)
                 s_corr = float(0.0)
                 if r2 < contact * contact and scorr_scale > 0.0:
                     w = poly6(r2, c.h2, c.poly6_coef)
-                    s_corr = -k_i * scorr_scale * wp.max(scorr_power(w * inv_wq_i, n_i) - rest_i, 0.0)
+                    s_corr = -k_i * wp.max(scorr_power(w * inv_wq_i, n_i) - rest_i, 0.0)
                     if wp.static(multiphase):
                         if mixed_i != 0:
                             mat_j = p.material[j]
                             if mat_j != mat_i:  # the mean of the two materials' s_corr: the pair term stays symmetric
-                                s_j = -p.scorr_k[mat_j] * scorr_scale * wp.max(
+                                s_j = -p.scorr_k[mat_j] * scorr_scale * mi * wp.max(
                                     scorr_power(w * p.scorr_inv_wq[mat_j], p.scorr_n[mat_j]) - p.scorr_rest[mat_j], 0.0)
-                                s_corr = 0.5 * (s_corr + s_j)
+                                mj = p.mass[j]  # 0.5 (s_i + s_j) 2 m_i m_j / (m_i + m_j), with m_i in k_i already
+                                s_corr = (s_corr + s_j) * (mj / (mi + mj))
                 g = wp.vec3(0.0)
                 if wp.static(pair_factors):
                     if from_lambda != 0:  # lambda's f_ij: no square root or division
@@ -598,29 +629,24 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                     if wp.static(bodies):
                         if p.corrected != 0:  # the corrected gradient (correct_gradient), symmetric in i and j
                             g = (L_i + p.grad_corr[j]) * g * 0.5
-                    mj = mi
-                    if mixed_i != 0:
-                        mj = p.mass[j]
-                    if mj == mi:
-                        dp += g * (lam_i + lam[j] + s_corr)
-                    else:  # Macklin et al. 2014, Eq. (2), relative to m_i
-                        dp += g * (lam_i + lam[j] * (mj / mi) + s_corr * (2.0 * mj / (mi + mj)))
+                    dp += g * (lam_pair + lam_mass[j] + s_corr)  # Macklin et al. 2014, Eq. (2), times m_i
                     if wp.static(bodies):
                         if body_i >= 0:
                             r = wp.sqrt(r2)
                             if r < contact and r > 0.0:
                                 body_j = p.body[j]
                                 if body_j >= 0 and body_j != body_i:  # contact between two bodies: keep 2r apart
+                                    mj = p.mass[j]
                                     dp_contact += d * ((contact - r) / r * mj / (mi + mj))
                 else:
-                    dp += g * (lam_i + lam[j] + s_corr)
+                    dp += g * (lam_pair + lam[j] + s_corr)
         gphi = wp.vec3(0.0)
         if from_lambda != 0:  # the lambda pass just before this one measured it at the same x*_i
             gphi = wall_grad[i]
         else:
             phi, gphi_here = boundary_density(xi, boundary, c.h)
             gphi = gphi_here
-        dp = dp * vol + dp_contact + gphi * lam_i
+        dp = dp * scale + dp_contact + gphi * lam_i
         x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
 
 
@@ -630,7 +656,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         x_pred: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
         p: Particles,
-        density_solve: wp.array(dtype=float),
+        volume: wp.array(dtype=float),
         lam_acc: wp.array(dtype=float),
         boundary: Boundary,
         c: SolverConstants,
@@ -643,7 +669,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     ):
         """Vorticity omega_i = sum_j V_j (v_i - v_j) x grad_i W_ij (Eq. (15); equal to v_ij x grad_pj W, v_ij = v_j - v_i).
 
-        V_j = m_j / rho_j uses the density of the last constraint pass. The same loop also measures the density
+        V_j = m_j / rho_j uses the density of the last constraint pass (volume, written by compute_lambda). The same loop also measures the density
         at the corrected positions (Eq. (2) plus the boundary term), the one reported and used by later passes, and
         the warm start of the next substep: the poly6 (Shepard) average of the lambda summed over this substep,
         lam_avg_i = sum_j W_ij lam_acc_j / sum_j W_ij (the particle itself included).
@@ -654,7 +680,8 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         first order in the interior, and drops the particle-scale part, which a fixed-count Jacobi solve leaves
         unconverged: fed back, that part is a delayed pressure that pumps energy into particle-scale jitter.
         What is averaged is the pressure-like m_j lambda_j (lambda is relative to the particle's mass, see the header),
-        which is continuous across an interface between materials: hence the factor m_j / m_i where masses differ.
+        which is continuous across an interface between materials: compiled for several materials, lam_acc holds
+        the sums in mass units (compute_lambda), and lam_avg_i = sum_j W_ij lam_acc_j / (m_i sum_j W_ij).
         It is taken here, at the end of the substep, rather than at the next substep's x*, so that it costs no pass
         of its own; the next substep's sort_by_cell gathers beta lam_avg as its warm-start lambda.
 
@@ -669,9 +696,6 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         rho = mi * c.poly6_zero
         num = c.poly6_zero * lam_acc[i]
         den = c.poly6_zero  # the particle itself is in the sum, so den > 0
-        mixed_i = int(1)  # evaluate the terms between materials for this particle
-        if wp.static(flagged):
-            mixed_i = nb.mixed[i]
         count_i = neighbor_count(nb, i)
         k = int(0)
         while k < count_i:  # not range(): see NEIGHBOR_LOOP
@@ -680,23 +704,15 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
             d = xi - x_pred[j]
             r2 = wp.dot(d, d)
             if r2 < c.h2:
-                mj = mi
                 wij = poly6(r2, c.h2, c.poly6_coef)
                 rho += mi * wij  # Solenthaler & Pajarola 2008, Eq. (5), as in compute_lambda
-                if wp.static(multiphase):
-                    if mixed_i != 0:
-                        mj = p.mass[j]
-                        num += wij * lam_acc[j] * (mj / mi)
-                    else:
-                        num += wij * lam_acc[j]
-                else:
-                    num += wij * lam_acc[j]
+                num += wij * lam_acc[j]  # m_j lambda_j for several materials: no mass read here
                 den += wij
                 r = wp.sqrt(r2)
                 g = spiky_grad(d, r, c.h, c.spiky_coef)
                 if wp.static(pair_factors):  # for the confinement pass (the compiler computes f_ij once)
                     nb.factor[i, k - 1] = spiky_factor(r, c.h, c.spiky_coef)
-                w += wp.cross(vi - v[j], g) * (mj / density_solve[j])
+                w += wp.cross(vi - v[j], g) * volume[j]
             else:
                 if wp.static(pair_factors):
                     nb.factor[i, k - 1] = 0.0
@@ -704,7 +720,10 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         rho_i = rho + p.rest_density[p.material[i]] * phi
         omega[i] = w
         density[i] = rho_i
-        lam_avg[i] = num / den
+        if wp.static(multiphase):
+            lam_avg[i] = num / (den * mi)
+        else:
+            lam_avg[i] = num / den
         omega_vol[i] = wp.vec3(wp.length(w), mi / rho_i, 0.0)
 
 
@@ -768,10 +787,6 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
             d = xi - x_pred[j]
             r2 = wp.dot(d, d)
             if r2 < c.h2:
-                mj = mi
-                if wp.static(multiphase):
-                    if mixed_i != 0:
-                        mj = p.mass[j]
                 wv = omega_vol[j]  # |omega_j| and V_j = m_j / rho_j (compute_vorticity)
                 vol = wv[1]
                 g = wp.vec3(0.0)
@@ -793,6 +808,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                         if r > 0.0:
                             acc -= d * (kappa * vol_ij * cohesion_spline(r, c.h, c.cohesion_coef) / r)
                 else:
+                    mj = p.mass[j]
                     c_ij = 0.5 * (c_i + p.viscosity[p.material[j]]) * (2.0 * mj / (mi + mj))
                     dv_pair += (v[j] - vi) * (vol_w * c_ij)
         f = wp.vec3(0.0)

@@ -15,7 +15,7 @@ from .scene import Scene, SceneError
 _VEC3, _FLOAT, _INT = 12, 4, 4
 STATE_BYTES = 2 * _VEC3  # State: particle_x, particle_v
 MODEL_BYTES = 2 * _INT + _FLOAT + _VEC3  # Model: particle_material, particle_mass, particle_body, body_rest
-# SolverPBF: x_grid (= omega = wall_grad), x_start (= omega_vol), x_pred, x_iter, x_cheb, v_a, v_b; density_solve,
+# SolverPBF: x_grid (= omega = wall_grad), x_start (= omega_vol), x_pred, x_iter, x_cheb, v_a, v_b; volume_solve,
 # density_s, density, lam, lam_acc_s, lam_acc; slot_of; and the particles' mass, material and body in slot order
 SOLVER_BYTES = 7 * _VEC3 + 6 * _FLOAT + _INT + _FLOAT + 2 * _INT
 HASH_GRID_BYTES = 2 * 2 * _INT  # solver.CellGrid: key and point_id, 2 n ints each (the radix sort's room)
@@ -76,6 +76,8 @@ def check_memory(scene: Scene, particle_count: int, device, max_neighbors: int, 
     per = bytes_per_particle(max_neighbors, device)
     if scene.rigids:  # SolverPBF.particles.grad_corr, the kernel gradient correction (a 3 x 3 matrix per slot)
         per += 9 * _FLOAT
+    if scene.rigids or len({block.material for block in scene.fluids}) > 1:
+        per += _FLOAT  # SolverPBF.lam_mass, m lambda for the several-material passes
     need = particle_count * per + fixed_bytes(scene)
     have = available_bytes(device) if available is None else available
     if have is not None and need > have:

@@ -133,11 +133,15 @@ class SolverPBF:
         self.x_pred = wp.zeros(n, dtype=wp.vec3, device=d)  # x*, slots [m]
         self.x_iter = wp.zeros(n, dtype=wp.vec3, device=d)  # x* + delta p, Jacobi double buffer, slots [m]
         self.x_cheb = wp.zeros(n, dtype=wp.vec3, device=d)  # x_{k-1} of the Chebyshev semi-iteration, slots [m]
-        self.density_solve = wp.zeros(n, dtype=float, device=d)  # rho [kg/m^3] of the latest lambda pass, slots
+        self.volume_solve = wp.zeros(n, dtype=float, device=d)  # m / rho [m^3] of the latest lambda pass, slots
         self.density_s = wp.zeros(n, dtype=float, device=d)  # rho [kg/m^3] at the committed positions, slots
         self.density = wp.zeros(n, dtype=float, device=d)  # the same in particle order
         self.lam = wp.zeros(n, dtype=float, device=d)  # lambda [m^2], slots
-        self.lam_acc_s = wp.zeros(n, dtype=float, device=d)  # lambda summed over a substep, warm pass incl., slots
+        # m lambda [kg m^2], slots, for the several-material delta p (kernels/pbf.py compute_delta_and_collide);
+        # empty for one material
+        self.lam_mass = wp.zeros(n if model.multiphase else 0, dtype=float, device=d)
+        # lambda summed over a substep, warm pass included, slots [m^2] (m lambda [kg m^2] for several materials)
+        self.lam_acc_s = wp.zeros(n, dtype=float, device=d)
         # its neighbourhood average, in particle order [m^2]: the next substep's warm start, and checkpoints
         # (compute_vorticity writes the average into lam, free by then, and commit scatters it here)
         self.lam_acc = wp.zeros(n, dtype=float, device=d)
@@ -236,7 +240,8 @@ class SolverPBF:
         self.launch(pbf.sort_by_cell, n,
                     [self.cells.point_id, self.x_grid, state_in.particle_x, state_in.particle_v, self.lam_acc,
                      max(self.warm_start, 0.0), m.particle_mass, m.particle_material, m.particle_body],
-                    [self.slot_of, self.x_pred, self.x_start, self.v_b, self.lam, ps.mass, ps.material, ps.body])
+                    [self.slot_of, self.x_pred, self.x_start, self.v_b, self.lam, self.lam_mass, ps.mass, ps.material,
+                     ps.body])
         self.launch(pbf.build_neighbors, n, [self.cells.grid, self.x_pred, self.constants, 0 if d.is_cuda else 1],
                     [self.neighbors.count, self.neighbors.index])
 
@@ -253,7 +258,7 @@ class SolverPBF:
         if self.warm_start <= 0.0:
             return
         self.launch(self.passes.compute_delta_and_collide, n,
-                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.wall_grad, ps,
+                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.lam_mass, self.wall_grad, ps,
                      self.model.boundary, c, 0.0, 0], [self.x_iter])
         self.x_pred, self.x_iter = self.x_iter, self.x_pred
         if self.hooks is not None:
@@ -263,12 +268,12 @@ class SolverPBF:
         m, c, n = self.model, self.constants, self.model.particle_count
         self.launch(self.passes.compute_lambda, n,
                     [self.neighbors, self.x_pred, self.particles, m.boundary, c, 1 if it == 0 else 0],
-                    [self.density_solve, self.lam, self.lam_acc_s, self.wall_grad])
+                    [self.volume_solve, self.lam, self.lam_acc_s, self.wall_grad, self.lam_mass])
 
     def _delta(self, it: int):
         m, c, n = self.model, self.constants, self.model.particle_count
         self.launch(self.passes.compute_delta_and_collide, n,
-                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.wall_grad,
+                    [self.neighbors, self.x_start, self.x_pred, self.lam, self.lam_mass, self.wall_grad,
                      self.particles, m.boundary, c, 1.0, 1], [self.x_iter])
         if not self.chebyshev:
             self.x_pred, self.x_iter = self.x_iter, self.x_pred
@@ -302,7 +307,7 @@ class SolverPBF:
     def _vorticity(self):
         m, c, n, nb = self.model, self.constants, self.model.particle_count, self.neighbors
         self.launch(self.passes.compute_vorticity, n,
-                    [nb, self.x_pred, self.v_a, self.particles, self.density_solve, self.lam_acc_s, m.boundary, c],
+                    [nb, self.x_pred, self.v_a, self.particles, self.volume_solve, self.lam_acc_s, m.boundary, c],
                     [self.omega, self.density_s, self.lam, self.omega_vol])
 
     def _confine_and_smooth(self):

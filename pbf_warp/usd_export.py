@@ -168,6 +168,11 @@ class UsdExporter:
         self._slot_arrays: dict = {}  # (slot, name) -> a Warp CPU array over the slot's view, for wp.copy
         self._pinned = None  # pinned.HostRegistration of the slots, when the frames come from a CUDA device
         self._events: dict = {}  # slot -> the wp.Event recorded after the copies into it
+        # from a CUDA device into page-locked slots: device-side copies of the frame's arrays, taken in stream order
+        # after its kernels, and the stream that copies them to the slot while the next frame runs (_copy_into)
+        self._staging: dict = {}  # name -> a device array like the simulator's
+        self._copy_stream = None
+        self._staged = None  # the wp.Event recorded on the simulation's stream after the staging copies
         self._pending = None  # (slot, header, event): the last frame, copied asynchronously, not yet handed over
 
     # -- the caller's side
@@ -240,11 +245,13 @@ class UsdExporter:
 
         Where ``sim.export_arrays()`` gives them (Simulator's: its Warp arrays of positions, velocities and
         densities, not copies) each array is copied once, by ``wp.copy``, from the device straight into a free slot
-        of the shared queue. From a CUDA device the slots are page-locked (pbf_warp.pinned), so the copy runs
-        asynchronously in stream order, after the frame's kernels and before the next frame's, and the frame goes
-        to the writers at the next call (or flush/close), once an event recorded after it has completed: the
-        simulation does not wait for the copy. Otherwise ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy arrays) are copied
-        into it. On the first frame also ``sim.particle_radius``, ``sim.material_ids()``, ``sim.material_names``
+        of the shared queue. From a CUDA device the slots are page-locked (pbf_warp.pinned): each array is copied on
+        the device, in stream order after the frame's kernels, into a staging array (28 bytes a particle), and from
+        there into the slot on a stream of its own, so that the copy over the bus runs beside the next frame's
+        kernels instead of between them; the frame goes to the writers at the next call (or flush/close), once an
+        event recorded after that copy has completed: the simulation does not wait for it. Otherwise
+        ``sim.positions()``, ``sim.velocities()``, ``sim.densities()`` (numpy arrays) are copied into it. On the
+        first frame also ``sim.particle_radius``, ``sim.material_ids()``, ``sim.material_names``
         and ``sim.scene``. Waits only when every slot is taken (the writers fell behind).
         """
         self._raise_writer_error()  # the writers stopped after an error (they were closed when it was raised)
@@ -332,6 +339,7 @@ class UsdExporter:
         Returns the event to wait for before the writers may read the slot (asynchronous copies from a CUDA device
         into page-locked slots), or None when the copies are done."""
         wp = device = None
+        staged = []  # (slot array, staging array): copied to the slot on the copy stream
         for name, a in arrays.items():
             if isinstance(a, np.ndarray) or not hasattr(a, "device"):
                 np.copyto(views[name], np.asarray(a).reshape(views[name].shape), casting="same_kind")
@@ -345,16 +353,32 @@ class UsdExporter:
                     raise TypeError(f"{name}: a {a.dtype.__name__} array of shape {a.shape} does not fit its "
                                     f"slot ({views[name].dtype}, {views[name].shape})")
                 self._slot_arrays[(slot, name)] = dst
+            if a.device.is_cuda and self.pinned:
+                device = a.device
+                stage = self._staging.get(name)
+                if stage is None or stage.shape != a.shape or stage.dtype != a.dtype:
+                    # once, between frames (the last frame's copy from it has completed: _submit_pending)
+                    stage = self._staging[name] = wp.empty_like(a)
+                wp.copy(stage, a)  # on the simulation's stream, after the frame's kernels: device memory, quick
+                staged.append((dst, stage))
+                continue
             wp.copy(dst, a)
             if a.device.is_cuda:
                 device = a.device
+        if staged:  # asynchronous: an event after the copies tells when the writers may read the slot
+            if self._copy_stream is None:
+                self._copy_stream = wp.Stream(device)
+                self._staged = wp.Event(device)
+            device.stream.record_event(self._staged)
+            self._copy_stream.wait_event(self._staged)
+            for dst, stage in staged:
+                wp.copy(dst, stage, stream=self._copy_stream)
+            event = self._events.get(slot)
+            if event is None:
+                event = self._events[slot] = wp.Event(device)
+            self._copy_stream.record_event(event)
+            return event
         if device is not None:
-            if self.pinned:  # asynchronous: an event after the copies tells when the writers may read the slot
-                event = self._events.get(slot)
-                if event is None:
-                    event = self._events[slot] = wp.Event(device)
-                device.stream.record_event(event)
-                return event
             wp.synchronize_device(device)  # a copy into pageable memory: done before the writer reads it
         return None
 
@@ -396,6 +420,7 @@ class UsdExporter:
             self._pinned.release()
             self._pinned = None
         self._events = {}
+        self._staging = {}
         try:
             q.close()
         except usd_writer.WriterDied:

@@ -28,10 +28,23 @@ def _free_block(n=10, domain=1.0, **sections):
     return scene_from_dict(merge(raw, sections), "free")
 
 
-def test_density_solve_conserves_linear_momentum():
-    # no walls within reach, no gravity, no viscosity/vorticity: only the density constraint acts
-    scene = _free_block(materials={"water": {"viscosity": 0.0, "vorticity": 0.0}})
+@pytest.mark.parametrize("densities", ["one", "two"])
+def test_density_solve_conserves_linear_momentum(densities):
+    # no walls within reach, no gravity, no viscosity/vorticity: only the density constraint acts. "two": the
+    # block's +x half a fluid of half the density, so the several-material passes' mass-weighted terms act
+    # (Macklin et al. 2014, Eq. (2): lambda_j and s_corr weighted by the masses, summed in mass units)
+    materials = {"water": {"viscosity": 0.0, "vorticity": 0.0}}
+    scene = _free_block(materials=materials)
+    if densities == "two":
+        materials["light"] = {"density": 500.0, "viscosity": 0.0, "vorticity": 0.0}
+        (block,) = scene.raw["fluid"]
+        lo, hi = block["lower"], block["upper"]
+        c = 0.5 * (lo[0] + hi[0])
+        scene = _free_block(materials=materials, fluid=[
+            {"material": "water", "lower": lo, "upper": [c, hi[1], hi[2]]},
+            {"material": "light", "lower": [c, lo[1], lo[2]], "upper": hi}])
     sim = pbf.Simulator(scene, device="cpu")
+    assert sim.model.multiphase == (densities == "two")
     rng = np.random.default_rng(3)
     x = sim.positions() + rng.uniform(-0.3 * S, 0.3 * S, size=(sim.particle_count, 3)).astype(np.float32)
     v = rng.normal(0.0, 0.05, size=(sim.particle_count, 3)).astype(np.float32) + np.float32([0.2, -0.1, 0.05])
@@ -122,7 +135,7 @@ def test_vorticity_of_a_rigid_rotation_is_twice_the_angular_velocity():
     sv.x_grid.assign(wp.array(x, dtype=wp.vec3, device="cpu"))  # x* in particle order
     sim.state.particle_v.assign(wp.array(v, dtype=wp.vec3, device="cpu"))
     sv._find_neighbors(sim.state)  # lists on these positions, the data sorted into slots (v into v_b)
-    rest = wp.full(sim.particle_count, 1000.0, dtype=float, device="cpu")
+    rest = wp.array(sv.particles.mass.numpy() / 1000.0, dtype=float, device="cpu")  # V_j at the rest density
     sv.launch(sv.passes.compute_vorticity, sim.particle_count,
               [sv.neighbors, sv.x_pred, sv.v_b, sv.particles, rest, sv.lam_acc_s, m.boundary, sv.constants],
               [sv.omega, sv.density_s, sv.lam, sv.omega_vol])

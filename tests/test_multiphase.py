@@ -104,7 +104,7 @@ def test_interface_reads_no_false_density():
     sv._find_neighbors(sim.state)  # the data sorted into slots, the lists built
     sv.lam.zero_()
     sv._lambda(0)
-    rho = sv.in_particle_order(sv.density_solve)
+    rho = sim.model.particle_mass.numpy() / sv.in_particle_order(sv.volume_solve)  # the pass writes V = m / rho
     x = sim.positions()
     names = np.array(sim.material_names)[sim.material_ids()]
     rest = np.where(names == "oil", 900.0, 1000.0)
