@@ -108,36 +108,6 @@ def cell_keys(
     point_id[i] = i
 
 
-# cell_materials' table: 0 for a cell with no particle, CELL_MIXED where its particles are of several materials,
-# else its particles' material + 1
-CELL_MIXED = wp.constant(-1)
-
-
-@wp.kernel
-def cell_materials(
-    g: CellGrid,
-    material: wp.array(dtype=int),
-    offset: int,
-    # outputs (cleared to 0 before: empty cells keep it)
-    cell_material: wp.array(dtype=int),
-):
-    """Which material each occupied cell holds: material + 1 when all its particles share one, else CELL_MIXED.
-    material: the particles' materials in slot order (kernels/pbf.py sort_by_cell). The thread of a cell's first
-    slot reads the cell's slots (a few, with cells of h)."""
-    s = wp.tid() + offset
-    k = g.key[s]
-    if s == g.start[k]:
-        m = material[s]
-        out = m + 1
-        t = s + 1
-        e = g.end[k]
-        while t < e:
-            if material[t] != m:
-                out = CELL_MIXED
-            t += 1
-        cell_material[k] = out
-
-
 @wp.kernel
 def cell_ranges(
     g: CellGrid,

@@ -128,9 +128,10 @@ class Neighbors:
     # A member here rather than a kernel argument: Warp's CPU build specialises a kernel for contiguous arrays only
     # while its arguments are one-dimensional, and without that lambda and delta p ran 7-10 % slower on the CPU
     factor: wp.array2d(dtype=float)
-    # 1 where some entry of the slot's list is of another material, else 0: written by the list build for the
-    # several-material passes without bodies (neighbor_passes' interface mark), and read by the lambda, delta p
-    # and confinement passes, which skip the per-pair material terms of a particle that is not marked
+    # 1 where some entry of the slot's list is of another material, else 0: written by the first lambda pass of a
+    # substep in the several-material passes without bodies (neighbor_passes' interface mark), and read
+    # by the passes after it, which skip the per-pair material terms of a particle whose neighbours are all of its
+    # own material
     mixed: wp.array(dtype=int)
 
 
@@ -237,54 +238,25 @@ def append_candidates(x_pred: wp.array(dtype=wp.vec3), xi: wp.vec3, s: int, firs
     return n
 
 
-@wp.func
-def other_material_within(x_pred: wp.array(dtype=wp.vec3), xi: wp.vec3, s: int, first: int, last: int, h2: float,
-                          material: wp.array(dtype=int), mat: int):
-    """1 if a slot of first .. last - 1 within h of xi (slot s excluded) is of another material than mat, else 0:
-    the interface mark's exact test, for the slot ranges whose cells hold another material (build_neighbors)."""
-    t = first
-    while t < last:  # not range(): see NEIGHBOR_LOOP
-        d = xi - x_pred[t]
-        if wp.dot(d, d) < h2 and t != s:
-            if material[t] != mat:
-                return 1
-        t += 1
-    return 0
-
-
 @wp.kernel
 def build_neighbors(
     g: CellGrid,
     x_pred: wp.array(dtype=wp.vec3),
     c: SolverConstants,
     branchless: int,
-    cell_material: wp.array(dtype=int),
-    material: wp.array(dtype=int),
-    mark: int,
     offset: int,
     # outputs
     count: wp.array(dtype=int),
     index: wp.array2d(dtype=int),
-    mixed: wp.array(dtype=int),
 ):
     """Algorithm 1, line 6: the particles within h of x*_s, stored by slot as slots. x_pred is x* in slot order
     (sort_by_cell), and the cells around the particle's that come within h of it are visited slot range by slot
     range (kernels/grid.py), so the candidates are read from consecutive addresses. branchless = 1 writes every
     candidate at the list's end and advances it only past those within h, which a CPU runs without mispredicted
-    branches (about one candidate in five is a neighbour); on a GPU the extra writes cost more than the branch.
-
-    mark = 1 (the several-material passes' interface mark, neighbor_passes) also writes mixed[s] = 1 where the
-    list holds a particle of another material than slot s's, else 0 (material in slot order). Only the slot ranges
-    whose cells hold another material (cell_material, kernels/grid.py cell_materials) are read for it, again,
-    and only until one is found (other_material_within): most particles, away from an interface, read a few
-    words of that table a row of cells and nothing else."""
+    branches (about one candidate in five is a neighbour); on a GPU the extra writes cost more than the branch."""
     s = wp.tid() + offset
     xi = x_pred[s]
     n = int(0)
-    mat_s = int(0)
-    mixed_s = int(0)
-    if mark != 0:
-        mat_s = material[s]
     # the cells that reach within h of x*_s: coordinates x0 .. x1 along each axis (on a wrapping axis not yet wrapped)
     x0 = cell_coord_of(g, xi[0] - c.h, 0)
     x1 = cell_coord_of(g, xi[0] + c.h, 0)
@@ -302,13 +274,8 @@ def build_neighbors(
                 for cx in range(x0, x1 + 1):
                     gx = cell_gap(g, xi, cx, 0)
                     if gzy + gx * gx < c.h2:  # else the whole cell is farther than h
-                        cell = row + cell_axis(g, cx, 0)
-                        first, last = cell_slots(g, cell)
+                        first, last = cell_slots(g, row + cell_axis(g, cx, 0))
                         n = append_candidates(x_pred, xi, s, first, last, c.h2, branchless, n, index)
-                        if mark != 0 and mixed_s == 0:
-                            cm = cell_material[cell]
-                            if cm != 0 and cm != mat_s + 1:  # the cell holds another material
-                                mixed_s = other_material_within(x_pred, xi, s, first, last, c.h2, material, mat_s)
             else:
                 # the row's cells within h are consecutive cell indices xa .. xb, so their slots are one range (keys
                 # are sorted): from the first occupied cell's first slot to the last occupied one's end
@@ -322,12 +289,6 @@ def build_neighbors(
                 while xb > xa and gzy + gb * gb >= c.h2:
                     xb -= 1
                     gb = cell_gap(g, xi, xb, 0)
-                other = int(0)  # some cell of the range holds another material
-                if mark != 0 and mixed_s == 0:
-                    for cx in range(xa, xb + 1):
-                        cm = cell_material[row + cx]
-                        if cm != 0 and cm != mat_s + 1:
-                            other = 1
                 first = int(0)
                 last = int(0)
                 for cx in range(xa, xb + 1):
@@ -341,11 +302,7 @@ def build_neighbors(
                         last = e
                         break
                 n = append_candidates(x_pred, xi, s, first, last, c.h2, branchless, n, index)
-                if other != 0:
-                    mixed_s = other_material_within(x_pred, xi, s, first, last, c.h2, material, mat_s)
     count[s] = n
-    if mark != 0:
-        mixed[s] = mixed_s
 
 
 @wp.kernel
@@ -446,20 +403,17 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     built with MODULE_OPTIONS.
 
     The interface mark (several materials without bodies; the namespace's interface_mark says whether the passes
-    have it): the list build (build_neighbors with mark = 1) marks in Neighbors.mixed each particle whose list
-    holds a particle of another material (reading again only the slot ranges whose cells hold another material,
-    kernels/grid.py cell_materials), and the passes (lambda, delta p, confinement) evaluate the per-pair terms
-    between materials (lambda's mass ratio, the mean s_corr and XSPH coefficient, the material compare) only for
-    marked particles: the others, all but those near an interface, skip them, which gives them the same numbers
-    bit for bit (their neighbours' materials equal theirs), as it would a marked particle whose neighbours are all
-    of its material. Delta p and vorticity read no neighbour's mass at all: the
-    several-material passes keep m lambda per particle (compute_lambda's lam_mass and lam_acc), and lambda writes
-    V = m / rho for vorticity's V_j. With bodies every particle keeps the terms (two bodies of one material must
-    still push each other apart). On the CPU (64.8k slab of `pbf-warp bench --overhead`, one thread) the mark
-    took the oil-on-water substep from +9.4 to +5.3 % over bare water. Until the ninth session the first lambda
-    pass of a substep set it from the list entries' materials, which cost that pass half as much again on an
-    H200 (1M slab: 0.273 against 0.179 ms for the other lambda passes). tests/test_multiphase.py and
-    tests/test_cuda.py check the mark against the lists, and that it changes nothing but the work.
+    have it): the first lambda pass of a substep (first = 1) also marks in Neighbors.mixed each particle with an
+    entry of another material in its list (within h or not), and the passes after it (lambda, delta p from a
+    lambda pass, confinement) evaluate the per-pair terms between materials (lambda's mass ratio, the mean s_corr
+    and XSPH coefficient, the material compare) only for marked particles: the others, all but those near an
+    interface, skip them, which gives them the same numbers bit for bit (their neighbours' materials equal theirs).
+    Delta p and vorticity read no neighbour's mass at all: the several-material passes keep m lambda per particle
+    (compute_lambda's lam_mass and lam_acc), and lambda writes V = m / rho for vorticity's V_j. With bodies every particle
+    keeps them (two bodies of one material must still push each other apart). On the CPU (64.8k slab of
+    `pbf-warp bench --overhead`, one thread) it took the oil-on-water substep from +9.4 to +5.3 % over bare water;
+    on an H200 (1M slab) from 3.628 to 3.575 ms a substep (bare 3.084; the frame +21.7 -> +20.9 %): little there,
+    where a warp's particles mostly share the mark, but not nothing (tests/test_cuda.py checks it on both).
 
     pair_factors (the CPU's): compute_lambda and compute_vorticity keep each list entry's spiky gradient factor,
     grad W_ij = f_ij x_ij (kernels/sph.py spiky_factor), in Neighbors.factor, and the pass after each at the same
@@ -516,12 +470,19 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         sum_grad2 = float(0.0)
         mixed_i = int(1)  # evaluate the terms between materials for this particle
         if wp.static(flagged):
-            mixed_i = nb.mixed[i]  # the interface mark, from the list build
+            if first != 0:
+                mixed_i = 0  # found below
+            else:
+                mixed_i = nb.mixed[i]
         count_i = neighbor_count(nb, i)
         k = int(0)
         while k < count_i:  # not range(): see NEIGHBOR_LOOP
             j = nb.index[i, k]
             k += 1
+            if wp.static(flagged):
+                if first != 0:  # every list entry, within h or not: a later pass may find it within h
+                    if p.material[j] != mat_i:
+                        mixed_i = 1
             d = xi - x_pred[j]
             r2 = wp.dot(d, d)
             if r2 < c.h2:
@@ -541,6 +502,9 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
             else:
                 if wp.static(pair_factors):
                     nb.factor[i, k - 1] = 0.0
+        if wp.static(flagged):
+            if first != 0:
+                nb.mixed[i] = mixed_i
         phi, gphi = boundary_density(xi, boundary, c.h)
         rho += rho0 * phi
         grad_i += gphi
@@ -629,7 +593,8 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                 L_i = p.grad_corr[i]
         mixed_i = int(1)  # evaluate the terms between materials for this particle
         if wp.static(flagged):
-            mixed_i = nb.mixed[i]  # the interface mark, from the list build
+            if from_lambda != 0:  # the lambda pass before this one marked it (the warm pass has none before it)
+                mixed_i = nb.mixed[i]
         count_i = neighbor_count(nb, i)
         k = int(0)
         while k < count_i:  # not range(): see NEIGHBOR_LOOP

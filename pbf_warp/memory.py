@@ -41,18 +41,12 @@ def bytes_per_particle(max_neighbors: int, device) -> int:
     return n + (0 if device.is_cuda else HOST_MODEL_BYTES + _FLOAT * max_neighbors)
 
 
-def _several_materials(scene: Scene) -> bool:
-    """Whether the scene may take the several-material passes (more than one fluid, or rigid bodies)."""
-    return bool(scene.rigids) or len({block.material for block in scene.fluids}) > 1
-
-
 def fixed_bytes(scene: Scene) -> int:
-    """Bytes independent of the particle count: the hash grid's cell tables (start and end per cell, and with
-    several materials the cells' materials for the interface mark)."""
+    """Bytes independent of the particle count: the hash grid's cell tables (start and end per cell)."""
     from .solver import hash_grid_dims
 
     cells = math.prod(hash_grid_dims(scene.domain, scene.particles.h))
-    return (3 if _several_materials(scene) else 2) * _INT * cells
+    return 2 * _INT * cells
 
 
 def available_bytes(device) -> int | None:
@@ -82,7 +76,7 @@ def check_memory(scene: Scene, particle_count: int, device, max_neighbors: int, 
     per = bytes_per_particle(max_neighbors, device)
     if scene.rigids:  # SolverPBF.particles.grad_corr, the kernel gradient correction (a 3 x 3 matrix per slot)
         per += 9 * _FLOAT
-    if _several_materials(scene):
+    if scene.rigids or len({block.material for block in scene.fluids}) > 1:
         per += _FLOAT  # SolverPBF.lam_mass, m lambda for the several-material passes
     need = particle_count * per + fixed_bytes(scene)
     have = available_bytes(device) if available is None else available

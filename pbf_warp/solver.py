@@ -167,10 +167,6 @@ class SolverPBF:
             self.body_r.assign(np.tile(np.eye(3, dtype=np.float32), (model.body_count, 1, 1)))
 
         self.cells = CellGrid(model.scene.domain, h, n, d, self.launch)
-        # which material each cell holds, for the interface mark of the several-material passes (kernels/grid.py
-        # cell_materials; 4 bytes a cell, only where the passes have the mark)
-        self.cell_material = wp.zeros(self.cells.grid.start.shape[0] if self.passes.interface_mark else 1,
-                                      dtype=int, device=d)
         nb = pbf.Neighbors()
         nb.count = wp.zeros(n, dtype=int, device=d)
         if d.is_cuda:  # slot-major storage, so that neighbouring threads read neighbouring words
@@ -180,9 +176,9 @@ class SolverPBF:
         # each entry's spiky gradient factor from the lambda (vorticity) pass, for the delta p (confinement) pass after
         # it: the CPU's passes only
         nb.factor = wp.zeros((0, 0) if d.is_cuda else nb.index.shape, dtype=float, device=d)
-        # which particles have a cell of another material within h (the list build marks them for the
-        # several-material passes without bodies: neighbor_passes' interface mark); 0 elsewhere, which is true of
-        # one material (4 bytes a particle)
+        # which particles have a neighbour of another material (the several-material passes without bodies mark
+        # them in the first lambda pass of a substep: neighbor_passes' interface mark); 0 elsewhere, which is true
+        # of one material (4 bytes a particle)
         nb.mixed = wp.zeros(n, dtype=int, device=d)
         self.neighbors = nb
 
@@ -246,14 +242,8 @@ class SolverPBF:
                      max(self.warm_start, 0.0), m.particle_mass, m.particle_material, m.particle_body],
                     [self.slot_of, self.x_pred, self.x_start, self.v_b, self.lam, self.lam_mass, ps.mass, ps.material,
                      ps.body])
-        mark = self.passes.interface_mark
-        if mark:  # the cells' materials, for the interface mark (kernels/pbf.py neighbor_passes)
-            self.cell_material.zero_()
-            self.launch(cell_grid.cell_materials, n, [self.cells.grid, ps.material], [self.cell_material])
-        self.launch(pbf.build_neighbors, n,
-                    [self.cells.grid, self.x_pred, self.constants, 0 if d.is_cuda else 1, self.cell_material,
-                     ps.material, 1 if mark else 0],
-                    [self.neighbors.count, self.neighbors.index, self.neighbors.mixed])
+        self.launch(pbf.build_neighbors, n, [self.cells.grid, self.x_pred, self.constants, 0 if d.is_cuda else 1],
+                    [self.neighbors.count, self.neighbors.index])
 
     def _correct_gradient(self):
         if not self.particles.corrected:

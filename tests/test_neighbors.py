@@ -129,9 +129,7 @@ def test_solver_cell_grid_lists_equal_brute_force(device, case, split):
         for branchless in (0, 1):
             counts = wp.zeros(count, dtype=int, device=dev)
             index = wp.full((count, MAX_LIST), -1, dtype=int, device=dev)
-            none = wp.zeros(1, dtype=int, device=dev)  # no interface mark (mark = 0): its arrays are not read
-            wp.launch(K.build_neighbors, count, [cells.grid, x_sorted, c, branchless, none, none, 0, 0],
-                      [counts, index, none], device=dev)
+            wp.launch(K.build_neighbors, count, [cells.grid, x_sorted, c, branchless, 0], [counts, index], device=dev)
             cnt, idx = counts.numpy(), index.numpy()
             assert cnt.max() < MAX_LIST
             found = np.zeros((count, count), dtype=bool)
