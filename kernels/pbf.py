@@ -143,12 +143,16 @@ def neighbor_count(nb: Neighbors, s: int):
 @wp.func
 def scorr_power(t: float, n: float):
     """t^n of s_corr (Eq. (13)): by multiplication where n is a whole number up to 8 (the paper's n = 4), which
-    costs a few multiplies instead of wp.pow's logarithm and exponential; wp.pow otherwise."""
+    costs a few multiplies instead of wp.pow's logarithm and exponential; wp.pow otherwise. A while loop, not
+    range() (see NEIGHBOR_LOOP): with range() the CPU's delta p pass took 9.0 ms instead of 8.1 (64k, one
+    thread), the same numbers bit for bit."""
     k = int(n)
     if float(k) == n and k >= 0 and k <= 8:
         r = float(1.0)
-        for _ in range(k):
+        m = int(0)
+        while m < k:
             r = r * t
+            m += 1
         return r
     return wp.pow(t, n)
 
