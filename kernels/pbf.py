@@ -63,7 +63,9 @@ SOLVE_PASS_REGISTERS = {"one": 32, "several": 32, "bodies": 40}
 # without bodies, which spilled at 40 (H100, the 1M slab of `pbf-warp bench --overhead` after 3 frames, one pass on
 # the oil-on-water state: 0.469 ms at 40 registers, 0.419 at 48, 0.358 at 64, the one-material pass 0.269; the
 # materials frame 13.69 ms against 14.26, bare 11.67; the several-material vorticity pass at 64 was slower, 0.294
-# against 0.261 ms a substep). The bodies' passes keep 40 (not measured at 64).
+# against 0.261 ms a substep). The bodies' passes keep 40 (not measured at 64). Rechecked after the mass-unit
+# passes (H200, the same state): confinement at 40 / 48 / 56 registers 0.417 / 0.375 / 0.373 ms against 0.353 at 64,
+# lambda and delta p at 40 no faster than at 32.
 VELOCITY_PASS_REGISTERS = 40  # compute_vorticity
 CONFINEMENT_PASS_REGISTERS = {"one": 40, "several": 64, "bodies": 40}  # apply_confinement_and_xsph, by variant
 # NEIGHBOR_LOOP: the loops over a neighbour list, and over a slot range in build_neighbors, are while loops whose
