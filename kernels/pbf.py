@@ -29,7 +29,9 @@
 # lambda_i is kept relative to m_i (lambda_i = m_i lambda_i^abs, with the weights m_i / m_k), so that for particles
 # of one mass every ratio is exactly 1 and the single-material solve is the 2013 paper's, bit for bit. Terms that
 # differ between materials are compiled only into the passes for several materials (neighbor_passes(True), chosen
-# when Model.multiphase), and evaluated there only where the masses differ (a mass compare).
+# when Model.multiphase): lambda weighs a pair by the masses only where they differ (a mass compare), and delta p
+# and vorticity sum in mass units (m lambda per particle, see compute_delta_and_collide), so that their pair loops
+# read a neighbour's mass only across an interface (s_corr's mean) or between rigid bodies.
 # Rigid particles (pbf_warp.kernels.rigid) take part in this solve like any other, which couples them both ways.
 
 from types import SimpleNamespace
@@ -414,9 +416,10 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     lambda pass, confinement) evaluate the per-pair terms between materials (lambda's mass ratio, the mean s_corr
     and XSPH coefficient, the material compare) only for marked particles: the others, all but those near an
     interface, skip them, which gives them the same numbers bit for bit (their neighbours' materials equal theirs).
-    Delta p and vorticity read no neighbour's mass at all: the several-material passes keep m lambda per particle
-    (compute_lambda's lam_mass and lam_acc), and lambda writes V = m / rho for vorticity's V_j. With bodies every particle
-    keeps them (two bodies of one material must still push each other apart). On the CPU (64.8k slab of
+    Delta p and vorticity read no neighbour's mass within one material (delta p reads it only for s_corr's mean
+    across an interface and for the push between bodies): the several-material passes keep m lambda per particle
+    (compute_lambda's lam_mass and lam_acc), and lambda writes V = m / rho for vorticity's V_j. With bodies every
+    particle keeps them (two bodies of one material must still push each other apart). On the CPU (64.8k slab of
     `pbf-warp bench --overhead`, one thread) it took the oil-on-water substep from +9.4 to +5.3 % over bare water;
     on an H200 (1M slab) from 3.628 to 3.575 ms a substep (bare 3.084; the frame +21.7 -> +20.9 %): little there,
     where a warp's particles mostly share the mark, but not nothing (tests/test_cuda.py checks it on both).
@@ -459,11 +462,12 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         volume_i = m_i / rho_i [m^3], the particle's volume at this density, is what compute_vorticity reads of each
         neighbour (V_j, no division per pair there). lam_acc sums the lambdas of the substep, warm pass included:
         on the first iteration (first = 1) lam still holds the warm-start lambda (gathered by sort_by_cell), which
-        the sum starts from; compiled for several materials it sums m_i lambda_i instead [kg m^2], from lam_mass.
-        Its neighbourhood average (compute_vorticity) is what the next substep's warm start reads. With
-        pair_factors, nb.factor[i, k] receives f_ik of list entry k (0 beyond h), for the delta p pass. Compiled
-        for several materials it also writes lam_mass_i = m_i lambda_i [kg m^2], which delta p reads of each neighbour instead of its mass and
-        lambda (unused, and may be empty, for one material).
+        the sum starts from; compiled for several materials it sums m_i lambda_i instead [kg m^2], starting from
+        lam_mass, where sort_by_cell left m_i times that warm-start lambda (so code that sets the warm start by hand
+        sets both). Its neighbourhood average (compute_vorticity) is what the next substep's warm start reads.
+        With pair_factors, nb.factor[i, k] receives f_ik of list entry k (0 beyond h), for the delta p pass.
+        Compiled for several materials it also writes lam_mass_i = m_i lambda_i [kg m^2], which delta p reads of
+        each neighbour instead of its mass and lambda (unused, and may be empty, for one material).
         """
         i = wp.tid() + offset
         xi = x_pred[i]

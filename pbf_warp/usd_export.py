@@ -359,7 +359,10 @@ class UsdExporter:
                 if stage is None or stage.shape != a.shape or stage.dtype != a.dtype:
                     # once, between frames (the last frame's copy from it has completed: _submit_pending)
                     stage = self._staging[name] = wp.empty_like(a)
-                wp.copy(stage, a)  # on the simulation's stream, after the frame's kernels: device memory, quick
+                # on the simulation's stream, after the frame's kernels: device memory, quick. It overwrites what the
+                # last frame's copy to its slot read on the copy stream, which nothing on the device orders: that
+                # copy is done because write_frame has waited for its event on the host (_submit_pending) first
+                wp.copy(stage, a)
                 staged.append((dst, stage))
                 continue
             wp.copy(dst, a)
@@ -421,6 +424,7 @@ class UsdExporter:
             self._pinned = None
         self._events = {}
         self._staging = {}
+        self._copy_stream = self._staged = None  # (a reopened exporter may take frames from another device)
         try:
             q.close()
         except usd_writer.WriterDied:

@@ -102,7 +102,8 @@ def test_interface_reads_no_false_density():
     sv = sim.solver
     sv.x_grid.assign(sim.state.particle_x)  # x* = x, in particle order
     sv._find_neighbors(sim.state)  # the data sorted into slots, the lists built
-    sv.lam.zero_()
+    sv.lam.zero_()  # no warm start (and its m lambda, which the several-material lambda pass starts its sum from)
+    sv.lam_mass.zero_()
     sv._lambda(0)
     rho = sim.model.particle_mass.numpy() / sv.in_particle_order(sv.volume_solve)  # the pass writes V = m / rho
     x = sim.positions()
