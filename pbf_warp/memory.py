@@ -76,8 +76,10 @@ def check_memory(scene: Scene, particle_count: int, device, max_neighbors: int, 
     per = bytes_per_particle(max_neighbors, device)
     if scene.rigids:  # SolverPBF.particles.grad_corr, the kernel gradient correction (a 3 x 3 matrix per slot)
         per += 9 * _FLOAT
+    # SolverPBF.lam_mass, m lambda for the several-material passes: pbf_warp.model.needs_several_materials' rule,
+    # read off the scene before any particle exists
     if scene.rigids or len({block.material for block in scene.fluids}) > 1:
-        per += _FLOAT  # SolverPBF.lam_mass, m lambda for the several-material passes
+        per += _FLOAT
     need = particle_count * per + fixed_bytes(scene)
     have = available_bytes(device) if available is None else available
     if have is not None and need > have:

@@ -172,7 +172,6 @@ class UsdExporter:
         # after its kernels, and the stream that copies them to the slot while the next frame runs (_copy_into)
         self._staging: dict = {}  # name -> a device array like the simulator's
         self._copy_stream = None
-        self._staged = None  # the wp.Event recorded on the simulation's stream after the staging copies
         self._pending = None  # (slot, header, event): the last frame, copied asynchronously, not yet handed over
 
     # -- the caller's side
@@ -371,9 +370,7 @@ class UsdExporter:
         if staged:  # asynchronous: an event after the copies tells when the writers may read the slot
             if self._copy_stream is None:
                 self._copy_stream = wp.Stream(device)
-                self._staged = wp.Event(device)
-            device.stream.record_event(self._staged)
-            self._copy_stream.wait_event(self._staged)
+            self._copy_stream.wait_stream(device.stream)  # after the staging copies
             for dst, stage in staged:
                 wp.copy(dst, stage, stream=self._copy_stream)
             event = self._events.get(slot)
@@ -424,7 +421,7 @@ class UsdExporter:
             self._pinned = None
         self._events = {}
         self._staging = {}
-        self._copy_stream = self._staged = None  # (a reopened exporter may take frames from another device)
+        self._copy_stream = None  # (a reopened exporter may take frames from another device)
         try:
             q.close()
         except usd_writer.WriterDied:
