@@ -43,7 +43,7 @@ import warp as wp
 import pbf_warp as pbf
 from pbf_warp.bench import parse_sizes, standard_scene
 from pbf_warp.kernels import pbf as K
-from pbf_warp.kernels.boundary import Boundary, boundary_density, project_collisions
+from pbf_warp.kernels.boundary import Boundary, boundary_density, boundary_density_gated, project_collisions
 from pbf_warp.kernels.sph import poly6, spiky_grad
 
 
@@ -212,12 +212,18 @@ def pack_vec4(x: wp.array(dtype=wp.vec3), w: wp.array(dtype=float), offset: int,
     out[i] = wp.vec4(x[i][0], x[i][1], x[i][2], w[i])
 
 
-@wp.kernel
-def boundary_only(x: wp.array(dtype=wp.vec3), boundary: Boundary, c: K.SolverConstants, offset: int,
-                  out: wp.array(dtype=float)):
-    i = wp.tid() + offset
-    phi, gphi = boundary_density(x[i], boundary, c.h)
-    out[i] = phi + gphi[0] + gphi[1] + gphi[2]
+def boundary_only(gated: bool):
+    """The boundary term alone, in the form the device's passes take (kernels/boundary.py BOUNDARY_CALLS)."""
+    density = boundary_density_gated if gated else boundary_density
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def boundary_term(x: wp.array(dtype=wp.vec3), boundary: Boundary, c: K.SolverConstants, offset: int,
+                      out: wp.array(dtype=float)):
+        i = wp.tid() + offset
+        phi, gphi = density(x[i], boundary, c.h)
+        out[i] = phi + gphi[0] + gphi[1] + gphi[2]
+
+    return boundary_term
 
 
 def main():
@@ -256,7 +262,7 @@ def main():
         "gather": (loop_gather, [s.neighbors, s.x_pred], [out]),
         "distance": (loop_density, [s.neighbors, s.x_pred, c], [out]),
         "gradient": (loop_gradient, [s.neighbors, s.x_pred, c], [out]),
-        "boundary": (boundary_only, [s.x_pred, m.boundary, c], [out]),
+        "boundary": (boundary_only(not dev.is_cuda), [s.x_pred, m.boundary, c], [out]),
         "lambda": (s.passes.compute_lambda, [s.neighbors, s.x_pred, s.particles, m.boundary, c, 0],
                    [s.volume_solve, s.lam, s.lam_acc_s, wall, s.lam_mass]),
         "lambda[several]": (several.compute_lambda, [s.neighbors, s.x_pred, s.particles, m.boundary, c, 0],

@@ -12,12 +12,14 @@
 #    velocity response with Coulomb friction and restitution after the velocity update.
 
 #
-# BOUNDARY_CALLS: the colliders' loops, and the container's edge terms, are functions of their own, called only where
-# they can add something (a scene with colliders; a particle within h of two walls). Written inline, they made
-# boundary_density too large for the CPU build to inline into its passes, and every call then copied the Boundary
-# struct (a few hundred bytes) onto the stack: at 64k particles (one thread, benchmarks/pass_anatomy.py) the
-# boundary term alone took 2.26 ms a pass, 0.40 ms split this way, and lambda 13.4 -> 11.7 ms. The numbers are the
-# same bit for bit (each function continues the sums it is handed, in the same order).
+# BOUNDARY_CALLS: the container's edge terms and the colliders' loop are functions of their own. The CPU's neighbour
+# passes take boundary_density_gated, which calls them only where they can add something (a particle within h of two
+# walls; a scene with colliders): with the loops inline, boundary_density was too large for the CPU build to inline
+# into its passes, and each call then copied the Boundary struct (a few hundred bytes): at 64k particles (one thread,
+# benchmarks/pass_anatomy.py) the boundary term alone took 2.26 ms a pass, gated 0.40 ms, and lambda 13.4 -> 11.7
+# ms. CUDA's passes call both every time, as the loops inline did: gated, lambda took 4.5 % longer there (H100, 1M,
+# benchmarks/overhead_phases.py, 0.80-0.81 against 0.76-0.78 ms a substep). The numbers are the same bit for bit
+# either way (each function continues the sums it is handed, in the same order).
 
 import warp as wp
 
@@ -174,57 +176,52 @@ def colliders_density(x: wp.vec3, colliders: wp.array(dtype=Collider), phi_table
     return phi, grad
 
 
-@wp.func
-def boundary_density(x: wp.vec3, b: Boundary, h: float):
-    """Normalised density phi [-] and its gradient [1/m] that the walls and colliders add at x.
+def boundary_density_function(gated: bool):
+    """boundary_density, built with the edge and collider terms called only where they can add something (gated:
+    the CPU's passes) or everywhere (see BOUNDARY_CALLS)."""
 
-    Near an edge of the container the two walls' half-spaces overlap behind both; that quarter-space is
-    subtracted once (pbf_warp.sph.edge_tables), so an edge particle of the rest lattice reads rho0.
+    @wp.func
+    def boundary_density(x: wp.vec3, b: Boundary, h: float):
+        """Normalised density phi [-] and its gradient [1/m] that the walls and colliders add at x.
 
-    phi is V sum_b W(x - x_b) over the virtual half-space lattice behind each boundary within h, so that
-    rho_i = sum_j m_j W_ij + rho0_i phi (Akinci et al. 2012, Eq. (4), with an analytic wall).
+        Near an edge of the container the two walls' half-spaces overlap behind both; that quarter-space is
+        subtracted once (pbf_warp.sph.edge_tables), so an edge particle of the rest lattice reads rho0.
 
-    The edges (where two walls or more lie within h) and the colliders are functions of their own, called only where
-    they can add something (BOUNDARY_CALLS).
-    """
-    domain = b.domain
-    phi = float(0.0)
-    grad = wp.vec3(0.0)
-    near = int(0)  # walls within h
-    for axis in range(3):
-        # lower wall, inward normal +e_axis
-        d = x[axis] - domain.lower[axis]
-        if d < h:
-            phi += wall_lookup(b.wall_phi, d, h)
-            grad[axis] = grad[axis] + wall_lookup(b.wall_grad, d, h)
-            near += 1
-        # upper wall, inward normal -e_axis
-        d = domain.upper[axis] - x[axis]
-        if d < h:
-            phi += wall_lookup(b.wall_phi, d, h)
-            grad[axis] = grad[axis] - wall_lookup(b.wall_grad, d, h)
-            near += 1
-    if near >= 2:  # an edge needs two walls within h
-        phi, grad = edges_density(x, domain, b.edge_phi, b.edge_grad, h, phi, grad)
-    if b.colliders.shape[0] > 0:
-        phi, grad = colliders_density(x, b.colliders, b.wall_phi, b.wall_grad, h, phi, grad)
-    return phi, grad
+        phi is V sum_b W(x - x_b) over the virtual half-space lattice behind each boundary within h, so that
+        rho_i = sum_j m_j W_ij + rho0_i phi (Akinci et al. 2012, Eq. (4), with an analytic wall).
+        """
+        domain = b.domain
+        phi = float(0.0)
+        grad = wp.vec3(0.0)
+        near = int(0)  # walls within h
+        for axis in range(3):
+            # lower wall, inward normal +e_axis
+            d = x[axis] - domain.lower[axis]
+            if d < h:
+                phi += wall_lookup(b.wall_phi, d, h)
+                grad[axis] = grad[axis] + wall_lookup(b.wall_grad, d, h)
+                near += 1
+            # upper wall, inward normal -e_axis
+            d = domain.upper[axis] - x[axis]
+            if d < h:
+                phi += wall_lookup(b.wall_phi, d, h)
+                grad[axis] = grad[axis] - wall_lookup(b.wall_grad, d, h)
+                near += 1
+        if wp.static(gated):
+            if near >= 2:  # an edge needs two walls within h
+                phi, grad = edges_density(x, domain, b.edge_phi, b.edge_grad, h, phi, grad)
+            if b.colliders.shape[0] > 0:
+                phi, grad = colliders_density(x, b.colliders, b.wall_phi, b.wall_grad, h, phi, grad)
+        else:
+            phi, grad = edges_density(x, domain, b.edge_phi, b.edge_grad, h, phi, grad)
+            phi, grad = colliders_density(x, b.colliders, b.wall_phi, b.wall_grad, h, phi, grad)
+        return phi, grad
+
+    return boundary_density
 
 
-@wp.func
-def colliders_moment(x: wp.vec3, colliders: wp.array(dtype=Collider), moment_n: wp.array(dtype=float),
-                     moment_t: wp.array(dtype=float), h: float, m_in: wp.mat33, near_in: int):
-    """boundary_moment's colliders: m_in plus each collider's share within h, near_in plus their count."""
-    m = m_in
-    near = near_in
-    for c in range(colliders.shape[0]):
-        d, n = collider_distance(colliders[c], x)
-        if d < h:
-            a = wall_lookup(moment_n, d, h)
-            t = wall_lookup(moment_t, d, h)
-            m += wp.outer(n, n) * (a - t) + wp.identity(n=3, dtype=float) * t
-            near += 1
-    return m, near
+boundary_density = boundary_density_function(False)
+boundary_density_gated = boundary_density_function(True)  # the CPU's passes (BOUNDARY_CALLS)
 
 
 @wp.func
@@ -248,8 +245,13 @@ def boundary_moment(x: wp.vec3, b: Boundary, h: float):
                     else:
                         m[k, k] = m[k, k] + t
                 near += 1
-    if b.colliders.shape[0] > 0:  # a function of its own (BOUNDARY_CALLS)
-        m, near = colliders_moment(x, b.colliders, b.wall_moment_n, b.wall_moment_t, h, m, near)
+    for c in range(b.colliders.shape[0]):
+        d, n = collider_distance(b.colliders[c], x)
+        if d < h:
+            a = wall_lookup(b.wall_moment_n, d, h)
+            t = wall_lookup(b.wall_moment_t, d, h)
+            m += wp.outer(n, n) * (a - t) + wp.identity(n=3, dtype=float) * t
+            near += 1
     return m, near
 
 
@@ -317,16 +319,6 @@ def collider_push(c: Collider, x: wp.vec3, x_prev: wp.vec3, radius: float, lo: w
 
 
 @wp.func
-def colliders_push(colliders: wp.array(dtype=Collider), x: wp.vec3, x_prev: wp.vec3, radius: float, lo: wp.vec3,
-                   hi: wp.vec3):
-    """project_collisions' colliders: x moved out of each in turn (collider_push)."""
-    p = x
-    for c in range(colliders.shape[0]):
-        p = collider_push(colliders[c], p, x_prev, radius, lo, hi)
-    return p
-
-
-@wp.func
 def project_collisions(x: wp.vec3, x_prev: wp.vec3, b: Boundary, radius: float):
     """Move x out of every collider and then into the domain box, keeping a distance r [m] from each surface.
 
@@ -336,8 +328,8 @@ def project_collisions(x: wp.vec3, x_prev: wp.vec3, b: Boundary, radius: float):
     lo = b.domain.lower + wp.vec3(radius)
     hi = b.domain.upper - wp.vec3(radius)
     p = x
-    if b.colliders.shape[0] > 0:  # a function of its own (BOUNDARY_CALLS)
-        p = colliders_push(b.colliders, p, x_prev, radius, lo, hi)
+    for c in range(b.colliders.shape[0]):
+        p = collider_push(b.colliders[c], p, x_prev, radius, lo, hi)
     return wp.vec3(
         wp.clamp(p[0], lo[0], hi[0]),
         wp.clamp(p[1], lo[1], hi[1]),
@@ -367,18 +359,6 @@ def contact_response(v: wp.vec3, v_in: wp.vec3, n: wp.vec3, friction: float, res
 
 
 @wp.func
-def colliders_velocity(colliders: wp.array(dtype=Collider), x: wp.vec3, v: wp.vec3, v_in: wp.vec3, touch: float):
-    """boundary_velocity's colliders: friction and restitution of each that x touches (within touch [m])."""
-    out = v
-    for c in range(colliders.shape[0]):
-        col = colliders[c]
-        d, n = collider_distance(col, x)
-        if d <= touch:
-            out = contact_response(out, v_in, n, col.friction, col.restitution)
-    return out
-
-
-@wp.func
 def boundary_velocity(x: wp.vec3, v: wp.vec3, v_in: wp.vec3, b: Boundary, radius: float, contact_margin: float):
     """Apply friction and restitution for every surface that x touches (within r + margin [m])."""
     domain = b.domain
@@ -393,6 +373,9 @@ def boundary_velocity(x: wp.vec3, v: wp.vec3, v_in: wp.vec3, b: Boundary, radius
             n = wp.vec3(0.0)
             n[axis] = -1.0
             out = contact_response(out, v_in, n, domain.friction, domain.restitution)
-    if b.colliders.shape[0] > 0:  # a function of its own (BOUNDARY_CALLS)
-        out = colliders_velocity(b.colliders, x, out, v_in, touch)
+    for c in range(b.colliders.shape[0]):
+        col = b.colliders[c]
+        d, n = collider_distance(col, x)
+        if d <= touch:
+            out = contact_response(out, v_in, n, col.friction, col.restitution)
     return out

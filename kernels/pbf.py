@@ -38,7 +38,8 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .boundary import Boundary, boundary_density, boundary_moment, boundary_velocity, project_collisions
+from .boundary import (Boundary, boundary_density, boundary_density_gated, boundary_moment, boundary_velocity,
+                       project_collisions)
 from .grid import CellGrid, cell_axis, cell_coord_of, cell_gap, cell_index, cell_slots
 from .sph import cohesion_spline, poly6, spiky_factor, spiky_grad
 
@@ -435,6 +436,9 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     solve_registers = SOLVE_PASS_REGISTERS[variant]
     confinement_registers = CONFINEMENT_PASS_REGISTERS[variant]
     flagged = multiphase and not bodies  # Neighbors.mixed is written and read (the interface mark, see above)
+    # the boundary term: the CPU's passes (pair_factors) call its edge and collider terms only where they add
+    # something (kernels/boundary.py BOUNDARY_CALLS)
+    wall_density = boundary_density_gated if pair_factors else boundary_density
 
     @wp.kernel(module="unique", module_options=MODULE_OPTIONS, cuda_max_registers=solve_registers)
     def compute_lambda(
@@ -515,7 +519,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         if wp.static(flagged):
             if first != 0:
                 nb.mixed[i] = mixed_i
-        phi, gphi = boundary_density(xi, boundary, c.h)
+        phi, gphi = wall_density(xi, boundary, c.h)
         rho += rho0 * phi
         grad_i += gphi
         constraint = wp.max(rho / rho0 - 1.0, 0.0)
@@ -654,7 +658,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         if from_lambda != 0:  # the lambda pass just before this one measured it at the same x*_i
             gphi = wall_grad[i]
         else:
-            phi, gphi_here = boundary_density(xi, boundary, c.h)
+            phi, gphi_here = wall_density(xi, boundary, c.h)
             gphi = gphi_here
         dp = dp * scale + dp_contact + gphi * lam_i
         x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
@@ -726,7 +730,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
             else:
                 if wp.static(pair_factors):
                     nb.factor[i, k - 1] = 0.0
-        phi, gphi = boundary_density(xi, boundary, c.h)
+        phi, gphi = wall_density(xi, boundary, c.h)
         rho_i = rho + p.rest_density[p.material[i]] * phi
         omega[i] = w
         density[i] = rho_i
