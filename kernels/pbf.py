@@ -68,9 +68,11 @@ SOLVE_PASS_REGISTERS = {"one": 32, "several": 32, "bodies": 40}
 # materials frame 13.69 ms against 14.26, bare 11.67; the several-material vorticity pass at 64 was slower, 0.294
 # against 0.261 ms a substep). The bodies' passes keep 40 (not measured at 64). Rechecked after the mass-unit
 # passes (H200, the same state): confinement at 40 / 48 / 56 registers 0.417 / 0.375 / 0.373 ms against 0.353 at 64,
-# lambda and delta p at 40 no faster than at 32.
+# lambda and delta p at 40 no faster than at 32. Then the confinement pass took the pairs across materials out of its
+# loop (INTERFACE_LOOP), and 48 became the best (H100, the same state: 0.302 ms a substep against 0.345 for the
+# pass before at 64, 0.311 at 40; the frame +11.4 % against +12.8 / +12.5 %).
 VELOCITY_PASS_REGISTERS = 40  # compute_vorticity
-CONFINEMENT_PASS_REGISTERS = {"one": 40, "several": 64, "bodies": 40}  # apply_confinement_and_xsph, by variant
+CONFINEMENT_PASS_REGISTERS = {"one": 40, "several": 48, "bodies": 40}  # apply_confinement_and_xsph, by variant
 # NEIGHBOR_LOOP: the loops over a neighbour list, and over a slot range in build_neighbors, are while loops whose
 # counter steps right after the index is read, not `for k in range(n)`: Warp's C++ range iterator costs the CPU
 # build a sixth of every neighbour pass (benchmarks/pass_anatomy.py, 64k, one thread: lambda 15.7 -> 13.1 ms, delta p
@@ -160,6 +162,13 @@ def scorr_power(t: float, n: float):
             m += 1
         return r
     return wp.pow(t, n)
+
+
+@wp.func
+def xsph_across(p: Particles, mat_j: int, c_i: float, mi: float, mj: float):
+    """The XSPH coefficient of a pair of two materials: the mean of their c, times 2 m_j / (m_i + m_j), so that the
+    exchange keeps momentum."""
+    return 0.5 * (c_i + p.viscosity[mat_j]) * (2.0 * mj / (mi + mj))
 
 
 @wp.kernel
@@ -424,6 +433,16 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     `pbf-warp bench --overhead`, one thread) it took the oil-on-water substep from +9.4 to +5.3 % over bare water;
     on an H200 (1M slab) from 3.628 to 3.575 ms a substep (bare 3.084; the frame +21.7 -> +20.9 %): little there,
     where a warp's particles mostly share the mark, but not nothing (tests/test_cuda.py checks it on both).
+
+    INTERFACE_LOOP (apply_confinement_and_xsph, several materials without bodies): the pair loop is one material's,
+    every pair taken as of the particle's own material, and a marked particle then runs a second loop over its list
+    for the pairs across materials, which takes back what the first gave them (XSPH with its own c, cohesion) and
+    adds their XSPH with the pair's mean coefficient. The first loop, without the terms between materials, needs
+    fewer registers (48 against 64, CONFINEMENT_PASS_REGISTERS): on an H100 (1M slab) the pass took 0.302 ms a
+    substep against 0.345. The same split of delta p's s_corr made it slower (1.098 against 1.055 ms a substep for
+    its four passes): its loop needs no more registers for the terms between materials, and the second loop is
+    extra work, so delta p keeps them in its loop. With bodies every particle would run both loops, so those passes
+    keep the terms in the loop too. The sums differ from one loop's only in their rounding.
 
     pair_factors (the CPU's): compute_lambda and compute_vorticity keep each list entry's spiky gradient factor,
     grad W_ij = f_ij x_ij (kernels/sph.py spiky_factor), in Neighbors.factor, and the pass after each at the same
@@ -812,9 +831,8 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                 vol_ij = 0.5 * (vol + vol_i)  # symmetric in i and j, so the pair terms keep momentum
                 vol_w = poly6(r2, c.h2, c.poly6_coef) * vol_ij
                 same = True
-                if wp.static(multiphase):
-                    if mixed_i != 0:
-                        same = p.material[j] == mat_i
+                if wp.static(multiphase and not flagged):  # with bodies, here (flagged: INTERFACE_LOOP)
+                    same = p.material[j] == mat_i
                 if same:
                     dv += (v[j] - vi) * vol_w
                     if kappa > 0.0:
@@ -822,9 +840,27 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                         if r > 0.0:
                             acc -= d * (kappa * vol_ij * cohesion_spline(r, c.h, c.cohesion_coef) / r)
                 else:
-                    mj = p.mass[j]
-                    c_ij = 0.5 * (c_i + p.viscosity[p.material[j]]) * (2.0 * mj / (mi + mj))
-                    dv_pair += (v[j] - vi) * (vol_w * c_ij)
+                    dv_pair += (v[j] - vi) * (vol_w * xsph_across(p, p.material[j], c_i, mi, p.mass[j]))
+        if wp.static(flagged):
+            if mixed_i != 0:  # INTERFACE_LOOP: the pairs across materials, which the loop took as i's own
+                k = int(0)
+                while k < count_i:
+                    j = nb.index[i, k]
+                    k += 1
+                    mat_j = p.material[j]
+                    if mat_j != mat_i:
+                        d = xi - x_pred[j]
+                        r2 = wp.dot(d, d)
+                        if r2 < c.h2:
+                            vol_ij = 0.5 * (omega_vol[j][1] + vol_i)
+                            vol_w = poly6(r2, c.h2, c.poly6_coef) * vol_ij
+                            dv_j = v[j] - vi
+                            dv -= dv_j * vol_w  # no XSPH of i's own c and no cohesion across: both taken back
+                            if kappa > 0.0:
+                                r = wp.sqrt(r2)
+                                if r > 0.0:
+                                    acc += d * (kappa * vol_ij * cohesion_spline(r, c.h, c.cohesion_coef) / r)
+                            dv_pair += dv_j * (vol_w * xsph_across(p, mat_j, c_i, mi, p.mass[j]))
         f = wp.vec3(0.0)
         eta_len = wp.length(eta)
         if eta_len > 0.0:
