@@ -63,11 +63,13 @@ def test_density_solve_conserves_linear_momentum(densities):
     assert np.abs(p1 - p0).max() < 1e-5 * scale
 
 
-@pytest.mark.parametrize("viscosity, cohesive", [(0.1, "water"), (0.0, "water"), (0.0, "half")])
+@pytest.mark.parametrize("viscosity, cohesive", [(0.1, "water"), (0.0, "water"), (0.0, "half"), (0.1, "unlike")])
 def test_xsph_and_cohesion_conserve_linear_momentum(viscosity, cohesive):
     # XSPH and cohesion are pair exchanges: what i takes from j, j must give to i. A block without gravity, XSPH or
     # cohesion on ("water": one cohesive material; "half": its -x half cohesive water, its +x half a fluid of the
-    # same density without cohesion, the several-material passes), kept near the origin of a small box so that
+    # same density without cohesion, the several-material passes; "unlike": XSPH alone, the +x half a lighter fluid
+    # of another viscosity, so that the pairs across the two take the mass-weighted mean coefficient in the
+    # confinement pass's second loop, kernels/pbf.py INTERFACE_LOOP), kept near the origin of a small box so that
     # float32 positions resolve its motion. With each neighbour's own volume V_j in the pair terms the XSPH block
     # changed its momentum here by 5.9e-3 of the scale at c = 0.1 and the cohesive one by 5.3e-2, and the
     # half-cohesive one took the one-material passes, which cohere across the interface (a larger such block drifted
@@ -76,7 +78,11 @@ def test_xsph_and_cohesion_conserve_linear_momentum(viscosity, cohesive):
     half = 0.5 * n * S
     sticky = {"density": 1000.0, "viscosity": viscosity, "vorticity": 0.0, "cohesion": 0.0 if viscosity else 30.0}
     fluid = [{"material": "sticky", "lower": [c - half] * 3, "upper": [c + half] * 3}]
-    if cohesive == "half":
+    dry = {"density": 1000.0, "viscosity": viscosity, "vorticity": 0.0}
+    if cohesive == "unlike":
+        sticky["cohesion"] = 0.0
+        dry = {"density": 800.0, "viscosity": 0.02, "vorticity": 0.0}
+    if cohesive in ("half", "unlike"):
         fluid = [{"material": "sticky", "lower": [c - half] * 3, "upper": [c, c + half, c + half]},
                  {"material": "dry", "lower": [c, c - half, c - half], "upper": [c + half] * 3}]
     raw = {
@@ -84,11 +90,11 @@ def test_xsph_and_cohesion_conserve_linear_momentum(viscosity, cohesive):
         "simulation": {"fps": 60, "substeps": 4, "iterations": 4, "gravity": [0.0, 0.0, 0.0]},
         "domain": {"lower": [0.0, 0.0, 0.0], "upper": [2 * c] * 3},
         "particles": {"radius": R},
-        "materials": {"sticky": sticky, "dry": {"density": 1000.0, "viscosity": viscosity, "vorticity": 0.0}},
+        "materials": {"sticky": sticky, "dry": dry},
         "fluid": fluid,
     }
     sim = pbf.Simulator(scene_from_dict(raw, "pairs"), device="cpu")
-    assert sim.model.multiphase == (cohesive == "half")
+    assert sim.model.multiphase == (cohesive in ("half", "unlike"))
     rng = np.random.default_rng(5)
     v = rng.normal(0.0, 0.05, size=(sim.particle_count, 3)).astype(np.float32)
     sim.state.particle_v.assign(v)
