@@ -8,6 +8,7 @@ substep for each size.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 
@@ -52,6 +53,9 @@ class BenchResult:
     bytes_per_particle: float
     phases_ms: dict
     cpu_ms_per_substep: float = 0.0  # the process's CPU time [ms] per substep, every thread's (CPU device only)
+    # the host's 1-minute load average before and after the timed substeps (None where the OS does not tell): on a
+    # shared machine other jobs lengthen the wall time, and this says how busy it was
+    load_average: list | None = None
 
 
 def _array_bytes(*objects) -> int:
@@ -129,6 +133,7 @@ def run_one(particle_count: int, device) -> BenchResult:
                 sim.solver.step(sim.state, sim.state, dt)
             graph = cap.graph
         wp.synchronize_device(sim.device)
+        load0 = _load_average()
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(TIMED_SUBSTEPS):
             if graph is not None:
@@ -137,6 +142,7 @@ def run_one(particle_count: int, device) -> BenchResult:
                 sim.solver.step(sim.state, sim.state, dt)
         wp.synchronize_device(sim.device)
         elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+        load1 = _load_average()
     ms = 1e3 * elapsed / TIMED_SUBSTEPS
     phases = _phase_times(sim, 10)
     return BenchResult(
@@ -151,7 +157,16 @@ def run_one(particle_count: int, device) -> BenchResult:
         bytes_per_particle=used / sim.particle_count,
         phases_ms=phases,
         cpu_ms_per_substep=0.0 if sim.device.is_cuda else 1e3 * cpu / TIMED_SUBSTEPS,
+        load_average=None if load0 is None or load1 is None else [load0, load1],
     )
+
+
+def _load_average() -> float | None:
+    """The host's 1-minute load average, None where the OS does not tell it."""
+    try:
+        return float(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return None
 
 
 @dataclass
@@ -229,8 +244,10 @@ def run(sizes, device, as_json: bool = False, baseline: bool = True) -> list[Ben
                 flush=True,
             )
             if r.cpu_ms_per_substep:
+                load = (f"; load average {r.load_average[0]:.2f} -> {r.load_average[1]:.2f} on {os.cpu_count()} "
+                        "cores" if r.load_average else "")
                 print(f"           process CPU time {r.cpu_ms_per_substep:.2f} ms/substep (all threads; other jobs on "
-                      "the machine lengthen the wall time, not this)", flush=True)
+                      f"the machine lengthen the wall time, not this){load}", flush=True)
             print("           phases, ms/substep (each timed alone): "
                   + "  ".join(f"{k} {v:.2f}" for k, v in r.phases_ms.items()), flush=True)
             ours_pair = 1e6 * r.ms_per_substep / (r.particles * max(r.mean_neighbors, 1e-9))

@@ -134,6 +134,23 @@ def test_leftover_frames_folder_counts_as_existing_output(tmp_path):
     assert r.returncode == 2 and "dam_break.frames" in r.stderr and "--force" in r.stderr
 
 
+def test_bench_reports_the_standard_workload(capsys):
+    # the standard block at a small size: the figures come back for a machine to read, and they describe the workload
+    # the issue asks for (a block on the rest lattice, 26 neighbours inside and fewer at its surface: 18.9 on average
+    # at 1k, none dropped), with the baseline at the same count, the phases of a substep and the host's load
+    import json
+
+    assert main(["bench", "--sizes", "1k", "--json"]) == 0
+    (r,) = json.loads(capsys.readouterr().out)
+    assert r["particles"] == 1000 and r["iterations"] == 4 and r["neighbor_overflow"] == 0
+    assert 15.0 < r["mean_neighbors"] < 33.0
+    assert r["ms_per_substep"] > 0.0 and r["cpu_ms_per_substep"] > 0.0 and r["bytes_per_particle"] > 0.0
+    assert {"find_neighbors", "lambda", "delta", "vorticity", "confine_and_smooth"} <= set(r["phases_ms"])
+    assert abs(r["baseline"]["particles"] - 1000) < 100 and r["baseline"]["ms_per_substep"] > 0.0
+    load = r["load_average"]
+    assert load is None or (len(load) == 2 and all(x >= 0.0 for x in load))
+
+
 def test_bench_export_reports_per_frame_cost(capsys):
     assert main(["bench", "--export", "--sizes", "2k", "--frames", "3", "--json"]) == 0
     import json
