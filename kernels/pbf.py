@@ -62,8 +62,8 @@ MODULE_OPTIONS = {"fast_math": True, "enable_backward": False, "default_grid_str
 wp.set_module_options(MODULE_OPTIONS)
 # compute_lambda, compute_delta_and_collide, by neighbor_passes' variant: one material, several, with bodies
 SOLVE_PASS_REGISTERS = {"one": 32, "several": 32, "bodies": 40}
-# The velocity passes: compute_vorticity at 40; apply_confinement_and_xsph at 40, but 64 for several materials
-# without bodies, which spilled at 40 (H100, the 1M slab of `pbf-warp bench --overhead` after 3 frames, one pass on
+# The velocity passes: compute_vorticity at 40; apply_confinement_and_xsph at 40, but 48 for several materials
+# without bodies (since INTERFACE_LOOP, below; before it 64, as this paragraph tells), which spilled at 40 (H100, the 1M slab of `pbf-warp bench --overhead` after 3 frames, one pass on
 # the oil-on-water state: 0.469 ms at 40 registers, 0.419 at 48, 0.358 at 64, the one-material pass 0.269; the
 # materials frame 13.69 ms against 14.26, bare 11.67; the several-material vorticity pass at 64 was slower, 0.294
 # against 0.261 ms a substep). The bodies' passes keep 40 (not measured at 64). Rechecked after the mass-unit
@@ -774,7 +774,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         v_out: wp.array(dtype=wp.vec3),
         v_confined: wp.array(dtype=wp.vec3),
     ):
-        """Vorticity confinement, XSPH viscosity and cohesion in one pass over the neighbours, all three evaluated on
+        """Vorticity confinement, XSPH viscosity and cohesion in one kernel over the neighbours, all three evaluated on
         the velocity v after the constraint solve (v_out = v + dt f + the XSPH and cohesion terms):
 
         * vorticity confinement (Eq. (16)): eta = grad |omega|, N = eta / |eta|, f = eps (N x omega), eps the
@@ -794,6 +794,12 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         c, times 2 m_j / (m_i + m_j), so that the exchange keeps momentum (a rigid particle, c = 0, then takes its
         share of the drag of the fluid beside it). v_confined, when given (a non-empty array), receives v + dt f
         alone, for diagnostics (the validation's energy budget splits confinement from XSPH with it).
+
+        Compiled for several materials without bodies, a particle of the interface mark runs a second loop over its
+        list (INTERFACE_LOOP, see neighbor_passes): the first took every pair as of its own material, and the second
+        takes back, for the pairs across materials, what the first added (XSPH with c_i, cohesion) and adds their
+        XSPH with the pair's coefficient; a particle whose neighbours are all of the other material so keeps a
+        cohesion of rounding size, not exactly 0.
         """
         i = wp.tid() + offset
         xi = x_pred[i]
@@ -809,7 +815,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         dv = wp.vec3(0.0)
         dv_pair = wp.vec3(0.0)
         acc = wp.vec3(0.0)
-        mixed_i = int(1)  # evaluate the terms between materials for this particle
+        mixed_i = int(1)  # run the second loop (INTERFACE_LOOP); read only where flagged
         if wp.static(flagged):
             mixed_i = nb.mixed[i]
         count_i = neighbor_count(nb, i)

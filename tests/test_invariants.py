@@ -105,7 +105,7 @@ def test_xsph_and_cohesion_conserve_linear_momentum(viscosity, cohesive):
     v1 = sim.velocities().astype(np.float64)
     scale = (m[:, None] * np.abs(v1)).sum()
     assert np.abs(v1 - v).max() > 0.01  # the exchanges were at work
-    assert np.abs((m[:, None] * v1).sum(0) - p0).max() < 2e-4 * scale  # 6e-6, 5e-5 and 4e-5 measured
+    assert np.abs((m[:, None] * v1).sum(0) - p0).max() < 2e-4 * scale  # 6e-6, 5e-5, 4e-5 and 6e-6 measured
 
 
 def test_block_at_rest_without_gravity_stays_at_rest():
