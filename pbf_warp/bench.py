@@ -53,8 +53,9 @@ class BenchResult:
     bytes_per_particle: float
     phases_ms: dict
     cpu_ms_per_substep: float = 0.0  # the process's CPU time [ms] per substep, every thread's (CPU device only)
-    # the host's 1-minute load average before and after the timed substeps (None where the OS does not tell): on a
-    # shared machine other jobs lengthen the wall time, and this says how busy it was
+    # the 1-minute load average before and after the timed substeps (None where the OS does not tell): this machine's
+    # runnable threads, the benchmark's own included, so other jobs here show in it (other virtual machines on the
+    # same host do not)
     load_average: list | None = None
 
 
