@@ -19,6 +19,9 @@ MODEL_BYTES = 2 * _INT + _FLOAT + _VEC3  # Model: particle_material, particle_ma
 # density_s, density, lam, lam_acc_s, lam_acc; slot_of; and the particles' mass, material and body in slot order
 SOLVER_BYTES = 7 * _VEC3 + 6 * _FLOAT + _INT + _FLOAT + 2 * _INT
 HASH_GRID_BYTES = 2 * 2 * _INT  # solver.CellGrid: key and point_id, 2 n ints each (the radix sort's room)
+# UsdExporter's device copies of a frame from CUDA (positions, velocities, densities: its staging arrays), allocated
+# at the first exported frame
+EXPORT_STAGING_BYTES = 2 * _VEC3 + _FLOAT
 # host copies the Model keeps (initial_positions, initial_velocities); on the CPU they share the same memory
 HOST_MODEL_BYTES = 2 * _VEC3
 # transient host memory while a block's lattice is built (float64 meshgrid, stack and the float32 copies)
@@ -87,6 +90,23 @@ def check_memory(scene: Scene, particle_count: int, device, max_neighbors: int, 
             f"{scene.source}: particles.radius: {particle_count:,} particles need about {_gb(need)} on {device} "
             f"({per} bytes per particle), but only {_gb(have)} is free; raise particles.radius or shrink the "
             "fluid blocks (halving r needs 8 times the particles)"
+        )
+    return need
+
+
+def check_export(scene: Scene, particle_count: int, device, *, available: int | None = None) -> int:
+    """Raise SceneTooLarge if exporting particle_count particles from a CUDA device would not leave room on it for
+    the exporter's frame copies (EXPORT_STAGING_BYTES a particle, beyond what the simulation holds already); 0 bytes
+    are needed on the CPU, which exports from its own arrays. Returns the bytes needed."""
+    if not device.is_cuda:
+        return 0
+    need = particle_count * EXPORT_STAGING_BYTES
+    have = available_bytes(device) if available is None else available
+    if have is not None and need > have:
+        raise SceneTooLarge(
+            f"{scene.source}: particles.radius: exporting {particle_count:,} particles from {device} needs about "
+            f"{_gb(need)} more for the frame copies ({EXPORT_STAGING_BYTES} bytes per particle), but only "
+            f"{_gb(have)} is free; raise particles.radius or shrink the fluid blocks"
         )
     return need
 

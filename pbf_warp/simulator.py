@@ -275,8 +275,10 @@ class Simulator:
         frames = self.params.frames if frames is None else frames
         exporter = contextlib.nullcontext()
         if output is not None and self._writes_output:
+            from . import memory
             from .usd_export import UsdExporter
 
+            memory.check_export(self.scene, self.particle_count, self.device)  # before a frame is written
             exporter = UsdExporter(output, fps=self.params.fps, writers=writers)
             if resume:
                 exporter.resume(self)

@@ -320,6 +320,24 @@ def test_a_scene_too_large_is_refused_before_allocation(monkeypatch, tmp_path):
     assert not (tmp_path / "m.usd").exists()
 
 
+def test_exporting_from_cuda_counts_the_frame_copies():
+    # a CUDA run that exports copies each frame on the device first (pbf_warp.usd_export, 28 bytes a particle):
+    # Simulator.run checks the room for them before the first frame; the CPU exports from its own arrays
+    class FakeCuda:
+        is_cuda = True
+
+        def __str__(self):
+            return "cuda:0"
+
+    scene = pbf.load_scene("dam_break")
+    need = memory.check_export(scene, 1_000_000, FakeCuda(), available=10**9)
+    assert need == 1_000_000 * memory.EXPORT_STAGING_BYTES == 28_000_000
+    with pytest.raises(memory.SceneTooLarge, match="frame copies") as info:
+        memory.check_export(scene, 1_000_000, FakeCuda(), available=need - 1)
+    assert "particles.radius" in str(info.value) and "cuda:0" in str(info.value)
+    assert memory.check_export(scene, 1_000_000, wp.get_device("cpu"), available=0) == 0
+
+
 def test_an_absurd_lattice_is_refused_before_it_is_built():
     scene = pbf.load_scene("dam_break", overrides={"particles.radius": 1e-5})  # 1.6e13 particles
     with pytest.raises(memory.SceneTooLarge, match="lattice points"):
