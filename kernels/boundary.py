@@ -10,7 +10,6 @@
 #    incompressible SPH", Eq. (4)) without sampling the walls.
 #  * collision projection inside the solver iterations (Macklin & Müller 2013, Algorithm 1, line 14) and a
 #    velocity response with Coulomb friction and restitution after the velocity update.
-
 #
 # BOUNDARY_CALLS: the container's edge terms and the colliders' loop are functions of their own. The CPU's neighbour
 # passes take boundary_density_gated, which calls them only where they can add something (a particle within h of two

@@ -63,10 +63,10 @@ wp.set_module_options(MODULE_OPTIONS)
 # compute_lambda, compute_delta_and_collide, by neighbor_passes' variant: one material, several, with bodies
 SOLVE_PASS_REGISTERS = {"one": 32, "several": 32, "bodies": 40}
 # The velocity passes: compute_vorticity at 40; apply_confinement_and_xsph at 40, but 48 for several materials
-# without bodies (since INTERFACE_LOOP, below; before it 64, as this paragraph tells), which spilled at 40 (H100, the 1M slab of `pbf-warp bench --overhead` after 3 frames, one pass on
-# the oil-on-water state: 0.469 ms at 40 registers, 0.419 at 48, 0.358 at 64, the one-material pass 0.269; the
-# materials frame 13.69 ms against 14.26, bare 11.67; the several-material vorticity pass at 64 was slower, 0.294
-# against 0.261 ms a substep). The bodies' passes keep 40 (not measured at 64). Rechecked after the mass-unit
+# without bodies (since INTERFACE_LOOP, below; before it 64, as this paragraph tells), which spilled at 40 (H100,
+# the 1M slab of `pbf-warp bench --overhead` after 3 frames, one pass on the oil-on-water state: 0.469 ms at 40
+# registers, 0.419 at 48, 0.358 at 64, the one-material pass 0.269; the materials frame 13.69 ms against 14.26, bare
+# 11.67; the several-material vorticity pass at 64 was slower, 0.294 against 0.261 ms a substep). The bodies' passes keep 40 (not measured at 64). Rechecked after the mass-unit
 # passes (H200, the same state): confinement at 40 / 48 / 56 registers 0.417 / 0.375 / 0.373 ms against 0.353 at 64,
 # lambda and delta p at 40 no faster than at 32. Then the confinement pass took the pairs across materials out of its
 # loop (INTERFACE_LOOP), and 48 became the best (H100, the same state: 0.302 ms a substep against 0.345 for the
@@ -702,8 +702,9 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     ):
         """Vorticity omega_i = sum_j V_j (v_i - v_j) x grad_i W_ij (Eq. (15); equal to v_ij x grad_pj W, v_ij = v_j - v_i).
 
-        V_j = m_j / rho_j uses the density of the last constraint pass (volume, written by compute_lambda). The same loop also measures the density
-        at the corrected positions (Eq. (2) plus the boundary term), the one reported and used by later passes, and
+        V_j = m_j / rho_j uses the density of the last constraint pass (volume, written by compute_lambda). The same
+        loop also measures the density at the corrected positions (Eq. (2) plus the boundary term), the one reported
+        and used by later passes, and
         the warm start of the next substep: the poly6 (Shepard) average of the lambda summed over this substep,
         lam_avg_i = sum_j W_ij lam_acc_j / sum_j W_ij (the particle itself included).
 

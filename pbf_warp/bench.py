@@ -163,7 +163,7 @@ def run_one(particle_count: int, device) -> BenchResult:
 
 
 def _load_average() -> float | None:
-    """The host's 1-minute load average, None where the OS does not tell it."""
+    """This machine's 1-minute load average, None where the OS does not tell it."""
     try:
         return float(os.getloadavg()[0])
     except (AttributeError, OSError):

@@ -74,14 +74,15 @@ def _gb(b: float) -> str:
     return f"{b / 1e9:.2f} GB"
 
 
-def check_memory(scene: Scene, particle_count: int, device, max_neighbors: int, *, available: int | None = None):
-    """Raise SceneTooLarge if particle_count particles of the scene will not fit the device's free memory."""
+def check_memory(scene: Scene, particle_count: int, device, max_neighbors: int, *, several_materials: bool,
+                 available: int | None = None):
+    """Raise SceneTooLarge if particle_count particles of the scene will not fit the device's free memory.
+    several_materials: whether the solver takes the several-material passes (pbf_warp.model.needs_several_materials),
+    which keep m lambda per particle (SolverPBF.lam_mass)."""
     per = bytes_per_particle(max_neighbors, device)
     if scene.rigids:  # SolverPBF.particles.grad_corr, the kernel gradient correction (a 3 x 3 matrix per slot)
         per += 9 * _FLOAT
-    # SolverPBF.lam_mass, m lambda for the several-material passes: pbf_warp.model.needs_several_materials' rule,
-    # read off the scene before any particle exists
-    if scene.rigids or len({block.material for block in scene.fluids}) > 1:
+    if several_materials:
         per += _FLOAT
     need = particle_count * per + fixed_bytes(scene)
     have = available_bytes(device) if available is None else available

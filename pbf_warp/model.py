@@ -133,7 +133,9 @@ class Model:
         self.body_count = len(start)
         start = [self.fluid_count + s0 for s0 in start]  # global particle indices
         x, v, mat = np.concatenate([x, xb]), np.concatenate([v, vb]), np.concatenate([mat, mb])
-        memory.check_memory(scene, len(x), self.device, MAX_NEIGHBORS if max_neighbors is None else max_neighbors)
+        self.multiphase = needs_several_materials(mat, self.body_count)
+        memory.check_memory(scene, len(x), self.device, MAX_NEIGHBORS if max_neighbors is None else max_neighbors,
+                            several_materials=self.multiphase)
         self.particle_count = len(x)
         self.initial_positions = x
         self.initial_velocities = v
@@ -155,7 +157,6 @@ class Model:
         self.material_scorr_n = wp.array(scorr[:, 1].astype(np.float32), dtype=float, device=d)
         self.material_scorr_inv_wq = wp.array(scorr[:, 2].astype(np.float32), dtype=float, device=d)
         self.material_scorr_rest = wp.array(scorr[:, 3].astype(np.float32), dtype=float, device=d)
-        self.multiphase = needs_several_materials(mat, self.body_count)
 
         particle_body = np.full(self.particle_count, -1, np.int32)
         body_rest = np.zeros((self.particle_count, 3), np.float32)
