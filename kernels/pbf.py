@@ -60,6 +60,13 @@ from .sph import cohesion_spline, poly6, spiky_factor, spiky_grad
 # here is differentiated, so no backward code is generated.
 MODULE_OPTIONS = {"fast_math": True, "enable_backward": False, "default_grid_stride": False}
 wp.set_module_options(MODULE_OPTIONS)
+# At 32 registers the several-material delta p spilled inside its pair loop (cuobjdump -sass of the sm_90 build,
+# which wp.compile_aot_module makes without a GPU): the squared rest spacing (2r)^2, computed before the loop, was
+# reloaded from local memory for every pair within h, and s_corr's parameters for every pair closer than 2r. It now
+# compares with SolverConstants.contact2 (an operand read from the constant bank, no register) and reads V and
+# lambda_i after the loop instead of holding them over it; its hot path has no local loads left. One H200, 1M slab,
+# same session (benchmarks/pass_variants.py): delta p 0.248 against 0.265 ms a launch; `pbf-warp bench --device cuda
+# --overhead --sizes 1M --frames 60`: materials +9.1 / +9.6 % against +10.3 / +10.4 / +10.6 %.
 # compute_lambda, compute_delta_and_collide, by neighbor_passes' variant: one material, several, with bodies
 SOLVE_PASS_REGISTERS = {"one": 32, "several": 32, "bodies": 40}
 # The velocity passes: compute_vorticity at 40; apply_confinement_and_xsph at 40, but 48 for several materials
@@ -93,6 +100,7 @@ class SolverConstants:
     poly6_zero: float  # W(0) = 315 / (64 pi h^3) [1/m^3]
     spiky_coef: float  # -45 / (pi h^6) [1/m^6]
     radius: float  # particle radius r [m]
+    contact2: float  # (2 r)^2, the squared rest spacing [m^2]
     relaxation: float  # epsilon of Eq. (11) [1/m^2] = relative relaxation * lattice sum |grad C|^2
     over_relaxation: float  # factor omega on delta p (relaxation of the Jacobi update) [-]
     contact_margin: float  # distance beyond r at which a particle counts as touching a surface [m]
@@ -602,9 +610,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         """
         i = wp.tid() + offset
         xi = x_pred[i]
-        lam_i = lam[i]
         mat_i = p.material[i]
-        rho0 = p.rest_density[mat_i]
         mi = p.mass[i]
         k_i = p.scorr_k[mat_i] * scorr_scale
         n_i = p.scorr_n[mat_i]
@@ -612,10 +618,8 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         rest_i = p.scorr_rest[mat_i]
         body_i = p.body[i]
         contact = 2.0 * c.radius
-        scale = mi / rho0  # V: the pair sum's factor, applied once after the loop
-        lam_pair = lam_i  # the particle's own share of each pair term
+        lam_pair = lam[i]  # the particle's own share of each pair term
         if wp.static(multiphase):  # the pair terms in mass units (see above)
-            scale = 1.0 / rho0
             lam_pair = lam_mass[i]
             k_i = k_i * mi
         dp = wp.vec3(0.0)  # the pressure pair sum, without the factor scale
@@ -639,7 +643,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                 # s_corr is nonzero only where W_ij > W(2r), i.e. closer than the rest spacing 2r, whatever the
                 # material's k, n and dq: most pairs skip the power (and the warm pass, scorr_scale 0, all of them)
                 s_corr = float(0.0)
-                if r2 < contact * contact and scorr_scale > 0.0:
+                if r2 < c.contact2 and scorr_scale > 0.0:
                     w = poly6(r2, c.h2, c.poly6_coef)
                     s_corr = -k_i * wp.max(scorr_power(w * inv_wq_i, n_i) - rest_i, 0.0)
                     if wp.static(multiphase):
@@ -679,7 +683,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
         else:
             phi, gphi_here = wall_density(xi, boundary, c.h)
             gphi = gphi_here
-        dp = dp * scale + dp_contact + gphi * lam_i
+        # V, the pair sum's factor (1 / rho0_i in mass units), and lambda_i, read after the loop: not held over it
+        scale = p.mass[i] / p.rest_density[mat_i]
+        if wp.static(multiphase):
+            scale = 1.0 / p.rest_density[mat_i]
+        dp = dp * scale + dp_contact + gphi * lam[i]
         x_out[i] = project_collisions(xi + dp * c.over_relaxation, x[i], boundary, c.radius)
 
 

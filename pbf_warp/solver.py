@@ -206,6 +206,7 @@ class SolverPBF:
         # s_corr (Eq. 13) is per material: Model.material_scorr_*
         c.over_relaxation = params.over_relaxation
         c.contact_margin = 0.01 * model.particle_radius
+        c.contact2 = (2.0 * model.particle_radius) ** 2
         c.cohesion_coef = 32.0 / (math.pi * h**9)
         c.moment = lattice.moment
         self.constants = c
