@@ -441,6 +441,11 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
     `pbf-warp bench --overhead`, one thread) it took the oil-on-water substep from +9.4 to +5.3 % over bare water;
     on an H200 (1M slab) from 3.628 to 3.575 ms a substep (bare 3.084; the frame +21.7 -> +20.9 %): little there,
     where a warp's particles mostly share the mark, but not nothing (tests/test_cuda.py checks it on both).
+    The first lambda pass costs more than the others (0.293 against 0.187 ms a launch, H200, 1M), but marking in
+    the list build instead was slower each time it was tried: from a table of each cell's material (ninth
+    session), from the cell grid (tenth), and (twelfth) inline for each accepted candidate, in a build kernel of
+    its own for several materials (56 registers against the bare build's 48): the same mark, but the materials
+    frame +12.2 / +11.9 % against +8.9 / +9.9 % for this pass's mark (one H200, 1M slab, alternating).
 
     INTERFACE_LOOP (apply_confinement_and_xsph, several materials without bodies): the pair loop is one material's,
     every pair taken as of the particle's own material, and a marked particle then runs a second loop over its list
