@@ -93,7 +93,11 @@ def test_boba_sinks_through_deep_tea():
     # (pbf_warp/materials.py): it falls at 0.26 / 0.14 m/s at 0.25 / 0.5 s (Newton drag in a water-thin tea: ~0.3 m/s
     # unbounded, some 0.2 m/s in this tube) and reaches the floor at 0.75 s: 1.79 r at 1 s, 1.71 r at 3 s, on part
     # of the floor layer of tea; on the tilted sphere lattice (test_styrofoam_floats_high_and_boba_rests_on_the_floor)
-    # 1.48 r at 1 s and 1.54 r at 3 s, on the floor
+    # 1.48 r at 1 s and 1.54 r at 3 s, on the floor. Whether a particle of the pearl's flat lower face reaches the
+    # floor, or the face comes to rest on one layer of tea (some 20 particles) that no lateral force squeezes out,
+    # depends on how its lattice lands on the tea's: shifting the pearl sideways by 0.02 or 0.30 of a spacing leaves
+    # it at 2.8-3.0 r from 1 s to 6 s, at rest (0, 0.05 to 0.25 and -0.1: 1.4-1.9 r; a scratch probe, twelfth
+    # session), and so does a change of rounding elsewhere. So the bound below is the floor or that one layer, not two
     r, n, depth = 0.003, 12, 22
     s = 2 * r
     raw = {
@@ -114,7 +118,7 @@ def test_boba_sinks_through_deep_tea():
     print(f"boba in deep tea: lowest particle {at_1s / r:.2f} r above the floor at 1 s, {low / r:.2f} r at 3 s "
           f"(the surface is at {2 * depth} r)")
     assert at_1s < 5.0 * r  # through the 44 r of tea within 1 s: falling at 0.1 m/s or more
-    assert low < 2.0 * r  # on the floor, no layer of tea under it
+    assert low < 3.5 * r  # at the bottom: on the floor or on its one layer of tea (the next layer would be at 5 r)
 
 
 def _pair_distances(x):
