@@ -22,6 +22,12 @@ a block, where a run pays it once at its end, so a short block overstates export
 particles with 8 writers, blocks of 10 frames read +23 to +26 %, blocks of 60 +9.2 to +9.9 % (the simulating
 process's CPU time +6.2 to +6.5 % in both). Hence blocks of 60 frames on CUDA by default (one second of animation,
 and more frames than the exporter's slots, so a writer slower than the solver would also stall write_frame).
+
+It also prints where the time goes: each configuration's time in Simulator.step (which ends with the frame's one
+synchronisation, so on CUDA it holds the device's time for the frame), and export's time in write_frame (of which
+waiting for a free slot) and at the end of a block. Simulator.step returns once the device has finished the frame,
+so on CUDA write_frame's work on the host runs while the device waits for the next frame's launch: all of it adds to
+the frame, where a longer step for export would mean the device's work itself took longer.
 """
 
 from __future__ import annotations
@@ -92,6 +98,15 @@ class OverheadResult:
     # configuration -> rms particle speed [m/s] after the last round: the slab should have stayed at rest (a few
     # cm/s), else the configurations did different work
     rms_speed: dict | None = None
+    # configuration -> median wall ms per frame in Simulator.step (which ends with the frame's one synchronisation,
+    # so on CUDA it holds the device's time for the frame)
+    step_ms_per_frame: dict | None = None
+    # where the export configuration's time beyond its steps goes, median wall ms per frame of each part:
+    # "write_frame" (UsdExporter.write_frame, on the simulating thread between two steps, while a CUDA device has
+    # no work queued), "slot_wait" (the part of write_frame spent waiting for a free slot: the writers behind) and
+    # "end_wait" (UsdExporter.flush at the end of the block, for the block's last layers: paid once a block, where a
+    # run pays it once)
+    export_parts_ms: dict | None = None
 
 
 def run_one(particle_count: int, device, frames: int = 10, writers: int | None = None,
@@ -108,6 +123,8 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
 
     times = {k: [] for k in sims}  # wall ms per frame of each block
     cpu = {k: [] for k in sims}  # this process's CPU ms per frame of each block (all its threads)
+    steps = {k: [] for k in sims}  # wall ms per frame in Simulator.step of each block
+    parts = {k: [] for k in ("write_frame", "slot_wait", "end_wait")}  # the export configuration's, each block
     with tempfile.TemporaryDirectory(prefix="pbf-warp-overhead-") as tmp:
         with UsdExporter(Path(tmp) / "overhead.usd", fps=sims["export"].scene.simulation.fps,
                          writers=writers) as exporter:
@@ -118,17 +135,30 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
                     sim = sims[name]
                     block = WARMUP_FRAMES if r == 0 else frames
                     wp.synchronize_device(device)
+                    in_step = in_write = 0.0
+                    slot_wait0 = exporter.timings.wait
                     t0, c0 = time.perf_counter(), time.process_time()
                     for _ in range(block):
+                        ta = time.perf_counter()
                         sim.step()
+                        tb = time.perf_counter()
+                        in_step += tb - ta
                         if name == "export":
                             exporter.write_frame(sim)
+                            in_write += time.perf_counter() - tb
+                    tc = time.perf_counter()
                     if name == "export":
                         exporter.flush()
                     wp.synchronize_device(device)
                     if r > 0:
-                        times[name].append((time.perf_counter() - t0) / block)
+                        t1 = time.perf_counter()
+                        times[name].append((t1 - t0) / block)
                         cpu[name].append((time.process_time() - c0) / block)
+                        steps[name].append(in_step / block)
+                        if name == "export":
+                            parts["write_frame"].append(in_write / block)
+                            parts["slot_wait"].append((exporter.timings.wait - slot_wait0) / block)
+                            parts["end_wait"].append((t1 - tc) / block)
     med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
     med_cpu = {k: 1e3 * float(np.median(v)) for k, v in cpu.items()}
     substeps = {s.substep_history[-1] for s in sims.values()}
@@ -145,6 +175,8 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
         export_writers=exporter.writers,
         rounds=rounds,
         rms_speed=rms,
+        step_ms_per_frame={k: 1e3 * float(np.median(v)) for k, v in steps.items()},
+        export_parts_ms={k: 1e3 * float(np.median(v)) for k, v in parts.items()},
     )
 
 
@@ -165,6 +197,11 @@ def run(sizes, device, frames: int = 10, as_json: bool = False, writers: int | N
             print(f"{'':>19}CPU time of this process: bare {c['bare']:.2f} ms/frame  materials {c['materials']:.2f} "
                   f"({r.cpu_overhead_percent['materials']:+.1f} %)  export {c['export']:.2f} "
                   f"({r.cpu_overhead_percent['export']:+.1f} %)", flush=True)
+            s, e = r.step_ms_per_frame, r.export_parts_ms
+            print(f"{'':>19}in Simulator.step: bare {s['bare']:.2f} ms/frame  materials {s['materials']:.2f}  export "
+                  f"{s['export']:.2f}; export's write_frame {e['write_frame']:.2f} (of which waiting for a slot "
+                  f"{e['slot_wait']:.2f}), the wait at a block's end for its last layers {e['end_wait']:.2f}",
+                  flush=True)
             v = r.rms_speed
             print(f"{'':>19}rms speed at the end (the slab at rest: a few cm/s): bare {v['bare']:.3f} m/s  materials "
                   f"{v['materials']:.3f}  export {v['export']:.3f}", flush=True)

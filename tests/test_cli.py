@@ -193,6 +193,13 @@ def test_bench_overhead_compares_like_with_like(capsys):
     # the slab stayed at rest, so every configuration did the same work frame after frame (a few cm/s at most)
     assert set(r["rms_speed"]) == set(r["ms_per_frame"]) and max(r["rms_speed"].values()) < 0.05
     assert r["rms_speed"]["export"] == r["rms_speed"]["bare"]  # the same simulation, only written out
+    # where the time goes: the parts are timed inside each block, so (medians keep the order of the blocks' values)
+    # none exceeds the block's time
+    steps, parts, total = r["step_ms_per_frame"], r["export_parts_ms"], r["ms_per_frame"]
+    assert set(steps) == set(total) and all(0 < steps[k] <= total[k] for k in total)
+    assert set(parts) == {"write_frame", "slot_wait", "end_wait"} and min(parts.values()) >= 0
+    assert parts["write_frame"] > 0 and parts["slot_wait"] <= parts["write_frame"]
+    assert max(parts["write_frame"], parts["end_wait"]) < total["export"]
 
 
 def test_run_with_several_writers_names_every_frame(tmp_path, capsys):
