@@ -30,5 +30,5 @@ for _ in range(20):
 wp.synchronize()
 print(f"render 1280x720 phong, {sim.particle_count} particles: {(time.perf_counter() - t) / 20 * 1e3:.1f} ms/frame (image read back each frame)")
 PY
-python3 -m pbf_warp.cli bench --device cuda --overhead --sizes "${OVERHEAD_SIZES:-1M}" --frames 10 2>&1 | tee "$OUT/overhead_cuda.log"
+python3 -m pbf_warp.cli bench --device cuda --overhead --sizes "${OVERHEAD_SIZES:-1M}" --writers 8 --rounds 3 --frames 60 2>&1 | tee "$OUT/overhead_cuda.log"
 python3 benchmarks/neighbor_build.py --device cuda --size 1M 2>&1 | tee "$OUT/neighbor_build_cuda.log"

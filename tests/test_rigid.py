@@ -82,22 +82,10 @@ def test_styrofoam_floats_high_and_boba_rests_on_the_floor():
     assert np.abs(boba.velocities()[body]).max() < 0.05
 
 
-def test_boba_sinks_through_deep_tea():
-    # a pearl of 1150 kg/m^3 (5 lattice spacings across) dropped into tea 22 layers deep, in a tube 12 sites wide:
-    # the bundled boba_tea's pearl and depth at its own radius. Without the kernel gradient correction
-    # (kernels/pbf.py correct_gradient) the tea's lattice carries a shear stress proportional to its pressure,
-    # and the pearl stops in mid-depth: 19 r above the floor at 3 s here (in the bundled scene's cup, 14-21 r at 4 s;
-    # likewise at r = 2.4 and 4 mm, with XSPH, vorticity or s_corr off, or with 8 iterations or 8 substeps).
-    # With it, the pearl sank, but slowly, held back by the artificial pressure s_corr: 12.7 r above the floor at 1 s,
-    # falling at 1.6-2.5 cm/s from 0.75 s on, and 3.0 r at 3 s. Milk tea and boba have no s_corr now
-    # (pbf_warp/materials.py): it falls at 0.26 / 0.14 m/s at 0.25 / 0.5 s (Newton drag in a water-thin tea: ~0.3 m/s
-    # unbounded, some 0.2 m/s in this tube) and reaches the floor at 0.75 s: 1.79 r at 1 s, 1.71 r at 3 s, on part
-    # of the floor layer of tea; on the tilted sphere lattice (test_styrofoam_floats_high_and_boba_rests_on_the_floor)
-    # 1.48 r at 1 s and 1.54 r at 3 s, on the floor. Whether a particle of the pearl's flat lower face reaches the
-    # floor, or the face comes to rest on one layer of tea (some 20 particles) that no lateral force squeezes out,
-    # depends on how its lattice lands on the tea's: shifting the pearl sideways by 0.02 or 0.30 of a spacing leaves
-    # it at 2.8-3.0 r from 1 s to 6 s, at rest (0, 0.05 to 0.25 and -0.1: 1.4-1.9 r; a scratch probe, twelfth
-    # session), and so does a change of rounding elsewhere. So the bound below is the floor or that one layer, not two
+def deep_tea(shift=0.0):
+    """A pearl of 1150 kg/m^3 (5 lattice spacings across) above tea 22 layers deep, in a tube 12 sites wide: the
+    bundled boba_tea's pearl and depth at its own radius (r = 3 mm), the pearl moved sideways (+x) by `shift`
+    lattice spacings (benchmarks/boba_placement.py tries several)."""
     r, n, depth = 0.003, 12, 22
     s = 2 * r
     raw = {
@@ -106,17 +94,35 @@ def test_boba_sinks_through_deep_tea():
         "domain": {"lower": [0.0, 0.0, 0.0], "upper": [n * s, (depth + 8) * s, n * s]},
         "particles": {"radius": r},
         "fluid": [{"material": "milk_tea", "lower": [0.0, 0.0, 0.0], "upper": [n * s, depth * s, n * s]}],
-        "rigid": [{"material": "boba", "shape": "sphere", "center": [n * s / 2, (depth + 4.67) * s, n * s / 2],
-                   "radius": 2.5 * s}],
+        "rigid": [{"material": "boba", "shape": "sphere",
+                   "center": [n * s / 2 + shift * s, (depth + 4.67) * s, n * s / 2], "radius": 2.5 * s}],
     }
-    sim = _settle(scene_from_dict(raw, "deep_tea"), 60)  # 1 s
+    return scene_from_dict(raw, "deep_tea")
+
+
+def test_boba_sinks_through_deep_tea():
+    # Without the kernel gradient correction (kernels/pbf.py correct_gradient) the tea's lattice carries a shear
+    # stress proportional to its pressure, and the pearl stops in mid-depth: 19 r above the floor at 3 s here (in the
+    # bundled scene's cup, 14-21 r at 4 s; likewise at r = 2.4 and 4 mm, with XSPH, vorticity or s_corr off, or with 8
+    # iterations or 8 substeps). With it, the pearl sank, but slowly, held back by the artificial pressure s_corr:
+    # 12.7 r above the floor at 1 s, falling at 1.6-2.5 cm/s from 0.75 s on, and 3.0 r at 3 s. Milk tea and boba have
+    # no s_corr now (pbf_warp/materials.py): it falls at 0.26 / 0.14 m/s at 0.25 / 0.5 s (Newton drag in a water-thin
+    # tea: ~0.3 m/s unbounded, some 0.2 m/s in this tube) and reaches the floor at 0.75 s: 1.42 r at 1 s, 1.64 r at
+    # 3 s (twelfth session). Whether a particle of the pearl's (tilted, pbf_warp/model.py SPHERE_LATTICE_UP) lattice
+    # reaches the floor, or the pearl comes to rest on the floor layer of tea (see "Known limit: the floor layer" in
+    # the README), depends on how its lattice lands on the tea's: of 16 placements (shift -0.4 to +0.5 spacings,
+    # benchmarks/boba_placement.py) 11 reach 1.4-1.9 r at 3 s and 5 rest on the layer at 2.5-3.0 r (0.02 and 0.30:
+    # 2.8-3.0 r from 1 s to 6 s, at rest), and a change of rounding elsewhere can move this placement from one set
+    # to the other. So the bound at 3 s is the floor or that one layer, not two; the sinking speed is checked at 1 s
+    r = 0.003
+    sim = _settle(deep_tea(), 60)  # 1 s
     body = sim.body_ids() >= 0
     at_1s = sim.positions()[body, 1].min()
     for _ in range(120):  # 3 s
         sim.step()
     low = sim.positions()[body, 1].min()
     print(f"boba in deep tea: lowest particle {at_1s / r:.2f} r above the floor at 1 s, {low / r:.2f} r at 3 s "
-          f"(the surface is at {2 * depth} r)")
+          f"(the surface is at 44 r)")
     assert at_1s < 5.0 * r  # through the 44 r of tea within 1 s: falling at 0.1 m/s or more
     assert low < 3.5 * r  # at the bottom: on the floor or on its one layer of tea (the next layer would be at 5 r)
 
