@@ -264,71 +264,115 @@ def append_candidates(x_pred: wp.array(dtype=wp.vec3), xi: wp.vec3, s: int, firs
     return n
 
 
-@wp.kernel
-def build_neighbors(
-    g: CellGrid,
-    x_pred: wp.array(dtype=wp.vec3),
-    c: SolverConstants,
-    branchless: int,
-    offset: int,
-    # outputs
-    count: wp.array(dtype=int),
-    index: wp.array2d(dtype=int),
-):
-    """Algorithm 1, line 6: the particles within h of x*_s, stored by slot as slots. x_pred is x* in slot order
-    (sort_by_cell), and the cells around the particle's that come within h of it are visited slot range by slot
-    range (kernels/grid.py), so the candidates are read from consecutive addresses. branchless = 1 writes every
-    candidate at the list's end and advances it only past those within h, which a CPU runs without mispredicted
-    branches (about one candidate in five is a neighbour); on a GPU the extra writes cost more than the branch."""
-    s = wp.tid() + offset
-    xi = x_pred[s]
-    n = int(0)
-    # the cells that reach within h of x*_s: coordinates x0 .. x1 along each axis (on a wrapping axis not yet wrapped)
-    x0 = cell_coord_of(g, xi[0] - c.h, 0)
-    x1 = cell_coord_of(g, xi[0] + c.h, 0)
-    for cz in range(cell_coord_of(g, xi[2] - c.h, 2), cell_coord_of(g, xi[2] + c.h, 2) + 1):
-        z = cell_axis(g, cz, 2)
-        gz = cell_gap(g, xi, cz, 2)
-        for cy in range(cell_coord_of(g, xi[1] - c.h, 1), cell_coord_of(g, xi[1] + c.h, 1) + 1):
-            y = cell_axis(g, cy, 1)
-            gy = cell_gap(g, xi, cy, 1)
-            gzy = gz * gz + gy * gy
-            if gzy >= c.h2:  # the whole row of cells is farther than h
-                continue
-            row = cell_index(g, 0, y, z)
-            if g.wrap[0] != 0:  # the x axis wraps: the row's cells need not be consecutive, so one at a time
-                for cx in range(x0, x1 + 1):
-                    gx = cell_gap(g, xi, cx, 0)
-                    if gzy + gx * gx < c.h2:  # else the whole cell is farther than h
-                        first, last = cell_slots(g, row + cell_axis(g, cx, 0))
-                        n = append_candidates(x_pred, xi, s, first, last, c.h2, branchless, n, index)
-            else:
-                # the row's cells within h are consecutive cell indices xa .. xb, so their slots are one range (keys
-                # are sorted): from the first occupied cell's first slot to the last occupied one's end
-                xa = x0
-                xb = x1
-                ga = cell_gap(g, xi, xa, 0)
-                while xa < xb and gzy + ga * ga >= c.h2:
-                    xa += 1
+# APPEND_NATIVE (the CPU's list build): append_candidates' loop, written in C++ over the raw pointers of the two
+# contiguous arrays (x_pred, the lists) so that the compiler sees a fixed stride, instead of Warp's array accesses,
+# which take each array's strides from memory: the same comparisons in the same order (the same lists, bit for bit),
+# the build 38.5 -> 29.1 ms at 64k particles (one thread, the standard bench's state after 8 frames; a scratch probe,
+# twelfth session; the traversal of the cells alone 7.8 ms); in the solver (benchmarks/overhead_phases.py --cpu-time,
+# one thread) the list build and sort 23.4-24.9 -> 16.0-16.4 ms a substep. Blocks of 8 candidates, their distances
+# first and then the appends, were no faster (28.8 ms), and a bit mask of each block's hits walked with
+# count-trailing-zeros slower (41 ms: a branch a hit). On CUDA the Warp loop stays, with its branch (branchless 0):
+# neighbor_build(False) gives the same PTX as the kernel before it (sm_90, wp.compile_aot_module, compared here).
+_APPEND_NATIVE = r"""
+const wp::vec3* x = (const wp::vec3*)x_pred.data;
+int* row = (int*)((char*)index.data + (size_t)s * index.strides[0]);
+const int capacity = index.shape[1];
+const float xi0 = xi[0], xi1 = xi[1], xi2 = xi[2];
+for (int t = first; t < last; ++t) {
+    const float d0 = xi0 - x[t][0], d1 = xi1 - x[t][1], d2 = xi2 - x[t][2];
+    const int inside = (d0 * d0 + d1 * d1 + d2 * d2 < h2) & (t != s);
+    if (n < capacity) row[n] = t;
+    n += inside;
+}
+return n;
+"""
+
+
+@wp.func_native(_APPEND_NATIVE)
+def append_candidates_native(x_pred: wp.array(dtype=wp.vec3), xi: wp.vec3, s: int, first: int, last: int, h2: float,
+                             branchless: int, n: int, index: wp.array2d(dtype=int)) -> int:
+    """append_candidates for the CPU (APPEND_NATIVE): branchless always; x_pred and index must be contiguous."""
+    ...
+
+
+def neighbor_build(native: bool):
+    """build_neighbors, with append_candidates' loop in Warp (native False: CUDA, and the reference) or in C++
+    (native True: the CPU's, APPEND_NATIVE). Each is a module of its own (module="unique"), built with
+    MODULE_OPTIONS."""
+    append = append_candidates_native if native else append_candidates
+
+    @wp.kernel(module="unique", module_options=MODULE_OPTIONS)
+    def build_neighbors(
+        g: CellGrid,
+        x_pred: wp.array(dtype=wp.vec3),
+        c: SolverConstants,
+        branchless: int,
+        offset: int,
+        # outputs
+        count: wp.array(dtype=int),
+        index: wp.array2d(dtype=int),
+    ):
+        """Algorithm 1, line 6: the particles within h of x*_s, stored by slot as slots. x_pred is x* in slot order
+        (sort_by_cell), and the cells around the particle's that come within h of it are visited slot range by slot
+        range (kernels/grid.py), so the candidates are read from consecutive addresses. branchless = 1 writes every
+        candidate at the list's end and advances it only past those within h, which a CPU runs without mispredicted
+        branches (about one candidate in five is a neighbour); on a GPU the extra writes cost more than the branch.
+        x_pred and index must be contiguous where native."""
+        s = wp.tid() + offset
+        xi = x_pred[s]
+        n = int(0)
+        # the cells that reach within h of x*_s: coordinates x0 .. x1 along each axis (on a wrapping axis not yet wrapped)
+        x0 = cell_coord_of(g, xi[0] - c.h, 0)
+        x1 = cell_coord_of(g, xi[0] + c.h, 0)
+        for cz in range(cell_coord_of(g, xi[2] - c.h, 2), cell_coord_of(g, xi[2] + c.h, 2) + 1):
+            z = cell_axis(g, cz, 2)
+            gz = cell_gap(g, xi, cz, 2)
+            for cy in range(cell_coord_of(g, xi[1] - c.h, 1), cell_coord_of(g, xi[1] + c.h, 1) + 1):
+                y = cell_axis(g, cy, 1)
+                gy = cell_gap(g, xi, cy, 1)
+                gzy = gz * gz + gy * gy
+                if gzy >= c.h2:  # the whole row of cells is farther than h
+                    continue
+                row = cell_index(g, 0, y, z)
+                if g.wrap[0] != 0:  # the x axis wraps: the row's cells need not be consecutive, so one at a time
+                    for cx in range(x0, x1 + 1):
+                        gx = cell_gap(g, xi, cx, 0)
+                        if gzy + gx * gx < c.h2:  # else the whole cell is farther than h
+                            first, last = cell_slots(g, row + cell_axis(g, cx, 0))
+                            n = append(x_pred, xi, s, first, last, c.h2, branchless, n, index)
+                else:
+                    # the row's cells within h are consecutive cell indices xa .. xb, so their slots are one range (keys
+                    # are sorted): from the first occupied cell's first slot to the last occupied one's end
+                    xa = x0
+                    xb = x1
                     ga = cell_gap(g, xi, xa, 0)
-                gb = cell_gap(g, xi, xb, 0)
-                while xb > xa and gzy + gb * gb >= c.h2:
-                    xb -= 1
+                    while xa < xb and gzy + ga * ga >= c.h2:
+                        xa += 1
+                        ga = cell_gap(g, xi, xa, 0)
                     gb = cell_gap(g, xi, xb, 0)
-                first = int(0)
-                last = int(0)
-                for cx in range(xa, xb + 1):
-                    f, e = cell_slots(g, row + cx)
-                    if e > f:
-                        first = f
-                        break
-                for cx in range(xb, xa - 1, -1):
-                    f, e = cell_slots(g, row + cx)
-                    if e > f:
-                        last = e
-                        break
-                n = append_candidates(x_pred, xi, s, first, last, c.h2, branchless, n, index)
-    count[s] = n
+                    while xb > xa and gzy + gb * gb >= c.h2:
+                        xb -= 1
+                        gb = cell_gap(g, xi, xb, 0)
+                    first = int(0)
+                    last = int(0)
+                    for cx in range(xa, xb + 1):
+                        f, e = cell_slots(g, row + cx)
+                        if e > f:
+                            first = f
+                            break
+                    for cx in range(xb, xa - 1, -1):
+                        f, e = cell_slots(g, row + cx)
+                        if e > f:
+                            last = e
+                            break
+                    n = append(x_pred, xi, s, first, last, c.h2, branchless, n, index)
+        count[s] = n
+
+    return build_neighbors
+
+
+build_neighbors = neighbor_build(False)
+build_neighbors_native = neighbor_build(True)
 
 
 @wp.kernel

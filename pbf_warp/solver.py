@@ -106,9 +106,11 @@ class SolverPBF:
             self.passes = pbf.SEVERAL_MATERIALS if d.is_cuda else pbf.SEVERAL_MATERIALS_CPU
         else:
             self.passes = pbf.WITH_BODIES if d.is_cuda else pbf.WITH_BODIES_CPU
+        # the list build: on the CPU with its candidate loop in C++ (kernels/pbf.py APPEND_NATIVE)
+        self.build_neighbors = pbf.build_neighbors if d.is_cuda else pbf.build_neighbors_native
         wp.load_module(pbf, device=d)  # compile before any threaded launch
         wp.load_module(cell_grid, device=d)
-        for kernel in vars(self.passes).values():
+        for kernel in (*vars(self.passes).values(), self.build_neighbors):
             # a CPU launch runs the block_dim 1 build (Warp's default there), so load that one, not the module's
             # default of 256, which no launch here uses
             if isinstance(kernel, wp.Kernel):
@@ -243,7 +245,7 @@ class SolverPBF:
                      max(self.warm_start, 0.0), m.particle_mass, m.particle_material, m.particle_body],
                     [self.slot_of, self.x_pred, self.x_start, self.v_b, self.lam, self.lam_mass, ps.mass, ps.material,
                      ps.body])
-        self.launch(pbf.build_neighbors, n, [self.cells.grid, self.x_pred, self.constants, 0 if d.is_cuda else 1],
+        self.launch(self.build_neighbors, n, [self.cells.grid, self.x_pred, self.constants, 0 if d.is_cuda else 1],
                     [self.neighbors.count, self.neighbors.index])
 
     def _correct_gradient(self):

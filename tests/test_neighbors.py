@@ -92,13 +92,27 @@ def _cell_grid_cases():
     return h, cases
 
 
+def _solver_lists(cells, x_sorted, c, count, capacity, dev):
+    """The lists of the first `count` slots from every build the solver may run (kernels/pbf.py build_neighbors with
+    and without its branchless loop, and on the CPU build_neighbors_native): yields (kernel, branchless, counts,
+    lists) as numpy arrays."""
+    from pbf_warp.kernels import pbf as K
+
+    builds = [(K.build_neighbors, 0), (K.build_neighbors, 1)] + ([(K.build_neighbors_native, 1)] if dev.is_cpu else [])
+    for build, branchless in builds:
+        counts = wp.zeros(count, dtype=int, device=dev)
+        index = wp.full((count, capacity), -1, dtype=int, device=dev)
+        wp.launch(build, count, [cells.grid, x_sorted, c, branchless, 0], [counts, index], device=dev)
+        yield build, branchless, counts.numpy(), index.numpy()
+
+
 @pytest.mark.parametrize("device", ["cpu"] + (["cuda:0"] if CUDA else []))
 @pytest.mark.parametrize("case", ["random", "cell_borders", "lattice", "outside", "wrapping", "thin"])
 @pytest.mark.parametrize("split", [(1, 1, 1), (2, 1, 1), (2, 3, 2)])
 def test_solver_cell_grid_lists_equal_brute_force(device, case, split):
-    """The solver's own search (solver.CellGrid, kernels/pbf.py build_neighbors, both of its loops) finds exactly
-    the pairs closer than h, whatever the domain: wrapping axes, thin domains, points outside it, cells of h and
-    finer ones."""
+    """The solver's own search (solver.CellGrid, kernels/pbf.py build_neighbors, both of its loops, and on the CPU
+    build_neighbors_native) finds exactly the pairs closer than h, whatever the domain: wrapping axes, thin domains,
+    points outside it, cells of h and finer ones."""
     from pbf_warp.kernels import pbf as K
     from pbf_warp.launch import Launcher
     from pbf_warp.solver import CellGrid, hash_grid_dims
@@ -126,11 +140,7 @@ def test_solver_cell_grid_lists_equal_brute_force(device, case, split):
         # beyond the active slots, stale data as a rank's solver holds it: the dropped points, near the others
         x_sorted = wp.array(np.concatenate([x[point_id], x[count:]]), dtype=wp.vec3, device=dev)
         want, ties = inside[:count, :count], tie[:count, :count]
-        for branchless in (0, 1):
-            counts = wp.zeros(count, dtype=int, device=dev)
-            index = wp.full((count, MAX_LIST), -1, dtype=int, device=dev)
-            wp.launch(K.build_neighbors, count, [cells.grid, x_sorted, c, branchless, 0], [counts, index], device=dev)
-            cnt, idx = counts.numpy(), index.numpy()
+        for build, branchless, cnt, idx in _solver_lists(cells, x_sorted, c, count, MAX_LIST, dev):
             assert cnt.max() < MAX_LIST
             found = np.zeros((count, count), dtype=bool)
             for s in range(count):
@@ -139,4 +149,38 @@ def test_solver_cell_grid_lists_equal_brute_force(device, case, split):
                 assert len(set(row)) == cnt[s]  # no pair twice (cells visited once each)
                 found[point_id[s], point_id[row]] = True
             wrong = (found != want) & ~ties
-            assert not wrong.any(), f"count {count}, branchless={branchless}: {wrong.sum()} pairs differ from brute force"
+            assert not wrong.any(), (f"count {count}, {build.key}, branchless={branchless}: {wrong.sum()} pairs differ "
+                                     "from brute force")
+
+
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda:0"] if CUDA else []))
+def test_solver_lists_past_their_capacity_keep_the_true_count(device):
+    """A list shorter than a particle's neighbours holds neighbours only, and its count is the true one (so the
+    overflow is counted and reported, pbf_warp/solver.py neighbor_overflow, never dropped unseen)."""
+    from pbf_warp.kernels import pbf as K
+    from pbf_warp.launch import Launcher
+    from pbf_warp.solver import CellGrid
+
+    h, cases = _cell_grid_cases()
+    domain, x = cases["random"]
+    x = x.astype(np.float32)
+    n, capacity = len(x), 4
+    d = np.linalg.norm(x[:, None, :].astype(np.float64) - x[None, :, :], axis=-1)
+    tie = np.abs(d - h) < 1e-5 * h
+    inside = (d < h) & ~np.eye(n, dtype=bool)
+    dev = wp.get_device(device)
+    cells = CellGrid(domain, h, n, dev, Launcher(dev, 2))
+    xs = wp.array(x, dtype=wp.vec3, device=dev)
+    c = K.SolverConstants()
+    c.h, c.h2 = h, h * h
+    cells.build(xs, n)
+    point_id = cells.point_id.numpy()[:n]
+    x_sorted = wp.array(x[point_id], dtype=wp.vec3, device=dev)
+    true_count = inside.sum(axis=1)[point_id]
+    sure = ~tie.any(axis=1)[point_id]  # no pair within rounding of h
+    assert (true_count[sure] > capacity).mean() > 0.5  # most lists overflow
+    for build, branchless, cnt, idx in _solver_lists(cells, x_sorted, c, n, capacity, dev):
+        assert np.array_equal(cnt[sure], true_count[sure]), f"{build.key}, branchless={branchless}"
+        for s in range(n):
+            row = idx[s, : min(cnt[s], capacity)]
+            assert len(set(row)) == len(row) and (inside | tie)[point_id[s], point_id[row]].all()  # neighbours only
