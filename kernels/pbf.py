@@ -269,7 +269,7 @@ def append_candidates(x_pred: wp.array(dtype=wp.vec3), xi: wp.vec3, s: int, firs
 # which take each array's strides from memory: the same comparisons in the same order (the same lists, bit for bit),
 # the build 38.5 -> 29.1 ms at 64k particles (one thread, the standard bench's state after 8 frames; a scratch probe,
 # twelfth session; the traversal of the cells alone 7.8 ms); in the solver (benchmarks/overhead_phases.py --cpu-time,
-# one thread) the list build and sort 23.4-24.9 -> 16.0-16.4 ms a substep. Blocks of 8 candidates, their distances
+# one thread) the list build and sort 23.4-24.9 -> 16.1-16.4 ms a substep. Blocks of 8 candidates, their distances
 # first and then the appends, were no faster (28.8 ms), and a bit mask of each block's hits walked with
 # count-trailing-zeros slower (41 ms: a branch a hit). On CUDA the Warp loop stays, with its branch (branchless 0):
 # neighbor_build(False) gives the same PTX as the kernel before it (sm_90, wp.compile_aot_module, compared here).

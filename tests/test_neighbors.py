@@ -94,16 +94,22 @@ def _cell_grid_cases():
 
 def _solver_lists(cells, x_sorted, c, count, capacity, dev):
     """The lists of the first `count` slots from every build the solver may run (kernels/pbf.py build_neighbors with
-    and without its branchless loop, and on the CPU build_neighbors_native): yields (kernel, branchless, counts,
-    lists) as numpy arrays."""
+    and without its branchless loop, and on the CPU build_neighbors_native): yields (label, counts, lists) as numpy
+    arrays. Each row is written through a view one entry shorter than the row beneath it, and that last entry must
+    stay untouched: a build writing one entry past a list's capacity would otherwise go unseen (on the CPU the next
+    row's first entry, written after it, hides it)."""
     from pbf_warp.kernels import pbf as K
 
-    builds = [(K.build_neighbors, 0), (K.build_neighbors, 1)] + ([(K.build_neighbors_native, 1)] if dev.is_cpu else [])
-    for build, branchless in builds:
+    builds = [("build_neighbors", K.build_neighbors, 0), ("build_neighbors, branchless", K.build_neighbors, 1)]
+    if dev.is_cpu:
+        builds.append(("build_neighbors_native", K.build_neighbors_native, 1))
+    for label, build, branchless in builds:
         counts = wp.zeros(count, dtype=int, device=dev)
-        index = wp.full((count, capacity), -1, dtype=int, device=dev)
-        wp.launch(build, count, [cells.grid, x_sorted, c, branchless, 0], [counts, index], device=dev)
-        yield build, branchless, counts.numpy(), index.numpy()
+        padded = wp.full((count, capacity + 1), -1, dtype=int, device=dev)
+        wp.launch(build, count, [cells.grid, x_sorted, c, branchless, 0], [counts, padded[:, :capacity]], device=dev)
+        rows = padded.numpy()
+        assert (rows[:, capacity] == -1).all(), f"{label}: written past the list's capacity"
+        yield label, counts.numpy(), rows[:, :capacity]
 
 
 @pytest.mark.parametrize("device", ["cpu"] + (["cuda:0"] if CUDA else []))
@@ -140,7 +146,7 @@ def test_solver_cell_grid_lists_equal_brute_force(device, case, split):
         # beyond the active slots, stale data as a rank's solver holds it: the dropped points, near the others
         x_sorted = wp.array(np.concatenate([x[point_id], x[count:]]), dtype=wp.vec3, device=dev)
         want, ties = inside[:count, :count], tie[:count, :count]
-        for build, branchless, cnt, idx in _solver_lists(cells, x_sorted, c, count, MAX_LIST, dev):
+        for label, cnt, idx in _solver_lists(cells, x_sorted, c, count, MAX_LIST, dev):
             assert cnt.max() < MAX_LIST
             found = np.zeros((count, count), dtype=bool)
             for s in range(count):
@@ -149,8 +155,7 @@ def test_solver_cell_grid_lists_equal_brute_force(device, case, split):
                 assert len(set(row)) == cnt[s]  # no pair twice (cells visited once each)
                 found[point_id[s], point_id[row]] = True
             wrong = (found != want) & ~ties
-            assert not wrong.any(), (f"count {count}, {build.key}, branchless={branchless}: {wrong.sum()} pairs differ "
-                                     "from brute force")
+            assert not wrong.any(), f"count {count}, {label}: {wrong.sum()} pairs differ from brute force"
 
 
 @pytest.mark.parametrize("device", ["cpu"] + (["cuda:0"] if CUDA else []))
@@ -179,8 +184,8 @@ def test_solver_lists_past_their_capacity_keep_the_true_count(device):
     true_count = inside.sum(axis=1)[point_id]
     sure = ~tie.any(axis=1)[point_id]  # no pair within rounding of h
     assert (true_count[sure] > capacity).mean() > 0.5  # most lists overflow
-    for build, branchless, cnt, idx in _solver_lists(cells, x_sorted, c, n, capacity, dev):
-        assert np.array_equal(cnt[sure], true_count[sure]), f"{build.key}, branchless={branchless}"
+    for label, cnt, idx in _solver_lists(cells, x_sorted, c, n, capacity, dev):
+        assert np.array_equal(cnt[sure], true_count[sure]), label
         for s in range(n):
             row = idx[s, : min(cnt[s], capacity)]
             assert len(set(row)) == len(row) and (inside | tie)[point_id[s], point_id[row]].all()  # neighbours only

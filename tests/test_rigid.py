@@ -75,7 +75,7 @@ def test_styrofoam_floats_high_and_boba_rests_on_the_floor():
     x = boba.positions()[body]
     print(f"boba ball: lowest particle {x[:, 1].min() / R:.2f} r above the floor")
     # on the floor, with no layer of water under it: a full layer (held at y = r by the floor) would keep the ball's
-    # lowest particle 3 r up or more. The ball's particles lie on a tilted lattice (pbf_warp.model SPHERE_LATTICE_UP):
+    # lowest particle about 2.5 r up or more (2.5-3.0 r in test_boba_sinks_through_deep_tea's placements that keep it). The ball's particles lie on a tilted lattice (pbf_warp.model SPHERE_LATTICE_UP):
     # on the fluid's own lattice it rested on a flat facet of 3 x 3 particles whose hollows held the floor layer, and
     # stayed 2.75-2.90 r above the floor from 1 s to 4 s (1.55-1.62 r tilted, from 1.5 s; benchmarks/sphere_tilt.py)
     assert x[:, 1].min() < 2.0 * R
