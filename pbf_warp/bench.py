@@ -2,13 +2,15 @@
 
 Spacing 2r, h = 4r (26 neighbours strictly inside h on the lattice), 4 iterations, vorticity and XSPH on;
 timed over substeps 20-60 after release. ``pbf-warp bench`` prints ms per substep and ns per particle per
-substep for each size.
+substep for each size, and at the end the performance table (Markdown, ``performance_table``) with the CPU model
+or the GPU card named, as the README's tables are made.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import platform
 import time
 from dataclasses import asdict, dataclass
 
@@ -57,6 +59,59 @@ class BenchResult:
     # runnable threads, the benchmark's own included, so other jobs here show in it (other virtual machines on the
     # same host do not)
     load_average: list | None = None
+    # the processor or card by name (device_model): the CPU's model and core count, or the CUDA device's name
+    device_model: str = ""
+
+
+def device_model(device) -> str:
+    """The machine a figure was measured on, by name: a CUDA device's name (e.g. "NVIDIA H100 80GB HBM3"), or the
+    CPU's model from /proc/cpuinfo (Linux; else what the platform module says) with its core count."""
+    device = wp.get_device(device)
+    if device.is_cuda:
+        return device.name
+    model = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    model = model or platform.processor() or platform.machine() or "unknown CPU"
+    return f"{model}, {os.cpu_count()} cores"
+
+
+def _ns_per_pair(ms_per_substep: float, particles: int, neighbors: float) -> float:
+    """ns per neighbour pair and substep: the substep's time over particles x mean neighbours."""
+    return 1e6 * ms_per_substep / (particles * max(neighbors, 1e-9))
+
+
+def performance_table(results, baseline: bool = True) -> str:
+    """The performance table of a run (Markdown): one row a size, the machine named above it."""
+    if not results:
+        return ""
+    r0 = results[0]
+    lines = [f"pbf-warp bench on {r0.device.split(' ')[0]}: {r0.device_model}; warp {wp.config.version}, "
+             f"{r0.iterations} iterations, substeps {WARMUP_SUBSTEPS}-{WARMUP_SUBSTEPS + TIMED_SUBSTEPS}", ""]
+    head = ["particles", "ms/substep", "ns/particle", "ns/neighbour pair", "neighbours", "overflow", "B/particle"]
+    if baseline:
+        head += ["Warp example_sph ms/substep", "its ns/particle", "its ns/neighbour pair (its neighbours)"]
+    lines += ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for r in results:
+        row = [f"{r.particles:,}", f"{r.ms_per_substep:.2f}", f"{r.ns_per_particle_substep:.0f}",
+               f"{_ns_per_pair(r.ms_per_substep, r.particles, r.mean_neighbors):.1f}", f"{r.mean_neighbors:.1f}",
+               f"{r.neighbor_overflow}", f"{r.bytes_per_particle:.0f}"]
+        if baseline:
+            b = getattr(r, "baseline", None)
+            if b:
+                pair = _ns_per_pair(b["ms_per_substep"], b["particles"], b["mean_neighbors"])
+                row += [f"{b['ms_per_substep']:.2f}", f"{b['ns_per_particle_substep']:.0f}",
+                        f"{pair:.1f} ({b['mean_neighbors']:.1f})"]
+            else:
+                row += ["—", "—", "—"]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
 
 
 def _array_bytes(*objects) -> int:
@@ -159,6 +214,7 @@ def run_one(particle_count: int, device) -> BenchResult:
         phases_ms=phases,
         cpu_ms_per_substep=0.0 if sim.device.is_cuda else 1e3 * cpu / TIMED_SUBSTEPS,
         load_average=None if load0 is None or load1 is None else [load0, load1],
+        device_model=device_model(sim.device),
     )
 
 
@@ -251,17 +307,19 @@ def run(sizes, device, as_json: bool = False, baseline: bool = True) -> list[Ben
                       f"the machine lengthen the wall time, not this){load}", flush=True)
             print("           phases, ms/substep (each timed alone): "
                   + "  ".join(f"{k} {v:.2f}" for k, v in r.phases_ms.items()), flush=True)
-            ours_pair = 1e6 * r.ms_per_substep / (r.particles * max(r.mean_neighbors, 1e-9))
+            ours_pair = _ns_per_pair(r.ms_per_substep, r.particles, r.mean_neighbors)
             print(f"           pbf-warp: {r.ns_per_particle_substep:.1f} ns/particle, {ours_pair:.2f} ns/neighbour pair "
                   f"per substep ({2 * r.iterations + 4} neighbour passes: list build, warm delta p, {r.iterations} x "
                   "(lambda, delta p), vorticity, confinement + XSPH)", flush=True)
             if b:
-                pair = 1e6 * b.ms_per_substep / (b.particles * max(b.mean_neighbors, 1e-9))
+                pair = _ns_per_pair(b.ms_per_substep, b.particles, b.mean_neighbors)
                 print(f"           baseline {b.name} at {b.particles} particles: {b.ms_per_substep:.2f} ms/substep, "
                       f"{b.ns_per_particle_substep:.1f} ns/particle, {pair:.2f} ns/neighbour pair per substep "
                       f"({b.mean_neighbors:.1f} neighbours; 2 hash-grid passes: density, forces)", flush=True)
     if as_json:
         print(json.dumps([{**asdict(r), "baseline": r.baseline} for r in results], indent=2))
+    else:
+        print("\n" + performance_table(results, baseline), flush=True)
     return results
 
 

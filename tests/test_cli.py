@@ -1,5 +1,6 @@
 """The command line: every bundled scene runs, and bad input gives one line, exit code 2, and no output."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -147,8 +148,29 @@ def test_bench_reports_the_standard_workload(capsys):
     assert r["ms_per_substep"] > 0.0 and r["cpu_ms_per_substep"] > 0.0 and r["bytes_per_particle"] > 0.0
     assert {"find_neighbors", "lambda", "delta", "vorticity", "confine_and_smooth"} <= set(r["phases_ms"])
     assert abs(r["baseline"]["particles"] - 1000) < 100 and r["baseline"]["ms_per_substep"] > 0.0
+    assert r["device_model"].endswith("cores")  # the CPU named (test_bench_prints_the_performance_table_...)
     load = r["load_average"]
     assert load is None or (len(load) == 2 and all(x >= 0.0 for x in load))
+
+
+def test_bench_prints_the_performance_table_with_the_machine_named(capsys):
+    # the table the README's are made from: a row a size, every column filled, the CPU's model named above it
+    from pbf_warp.bench import device_model
+
+    model = device_model("cpu")
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        names = [l.split(":", 1)[1].strip() for l in cpuinfo.read_text().splitlines() if l.lower().startswith("model name")]
+        assert not names or model.startswith(names[0])
+    assert model.endswith(f"{os.cpu_count()} cores")
+    assert main(["bench", "--sizes", "1k"]) == 0
+    out = capsys.readouterr().out
+    assert f"pbf-warp bench on cpu: {model}; warp " in out
+    table = [line for line in out.splitlines() if line.startswith("|")]
+    assert len(table) == 3 and table[0].startswith("| particles | ms/substep | ns/particle | ns/neighbour pair")
+    head, row = (line.strip("|").split("|") for line in (table[0], table[2]))
+    assert len(head) == len(row) and row[0].strip() == "1,000" and all(c.strip() not in ("", "—") for c in row)
+    assert float(row[1]) > 0 and row[5].strip() == "0"  # ms/substep; no list overflowed
 
 
 def test_bench_export_reports_per_frame_cost(capsys):
