@@ -70,16 +70,26 @@ def test_styrofoam_floats_high_and_boba_rests_on_the_floor():
     print(f"styrofoam ball: {100 * submerged:.1f} % of its height submerged")
     assert submerged < 0.3  # 40 kg/m^3: Archimedes puts a sphere about 13 % of its height in (13.6 % here)
 
-    boba = _settle(pool(ball("boba", depth * S - 3 * S), n=n, depth=depth), 120)
-    body = boba.body_ids() >= 0
-    x = boba.positions()[body]
-    print(f"boba ball: lowest particle {x[:, 1].min() / R:.2f} r above the floor")
-    # on the floor, with no layer of water under it: a full layer (held at y = r by the floor) would keep the ball's
-    # lowest particle about 2.5 r up or more (2.5-3.0 r in test_boba_sinks_through_deep_tea's placements that keep it). The ball's particles lie on a tilted lattice (pbf_warp.model SPHERE_LATTICE_UP):
-    # on the fluid's own lattice it rested on a flat facet of 3 x 3 particles whose hollows held the floor layer, and
-    # stayed 2.75-2.90 r above the floor from 1 s to 4 s (1.55-1.62 r tilted, from 1.5 s; benchmarks/sphere_tilt.py)
-    assert x[:, 1].min() < 2.0 * R
-    assert np.abs(boba.velocities()[body]).max() < 0.05
+    # A pearl of 1150 kg/m^3 reaches the bottom, at rest. Whether a particle of it reaches the floor, or it rests on
+    # the floor layer of water (held at y = r by the floor: the ball's lowest particle then 2.5-3.0 r up), depends
+    # on how its lattice lands on the water's, so it is dropped at six places a fraction of a spacing apart
+    # (shift, +x). Its particles lie on a tilted lattice (pbf_warp.model SPHERE_LATTICE_UP): on the fluid's own
+    # lattice it rests on a flat facet of 3 x 3 particles whose hollows hold the floor layer, and none of seven
+    # placements reached the floor (2.76-2.90 r at 2 s, twelfth session; benchmarks/sphere_tilt.py up=0,1,0:
+    # 2.75-2.90 r from 1 s to 4 s). Tilted, 7 of 15 placements from -0.4 to +0.45 spacings reached it (1.51-1.67 r)
+    # and 8 rested on the layer (2.63-2.93 r); of the six here 0, 0.2 and 0.35 reach it
+    # (benchmarks/boba_placement.py pool=1 seconds=2 [untilted=1] SHIFT ...).
+    lows = []
+    for shift in (0.0, 0.1, 0.2, 0.3, 0.35, -0.2):
+        pearl = ball("boba", depth * S - 3 * S)
+        pearl["center"][0] += shift * S
+        boba = _settle(pool(pearl, n=n, depth=depth), 120)
+        body = boba.body_ids() >= 0
+        lows.append(boba.positions()[body, 1].min() / R)
+        assert np.abs(boba.velocities()[body]).max() < 0.05  # at rest
+    print("boba ball: lowest particle above the floor [r], by placement: " + " ".join(f"{v:.2f}" for v in lows))
+    assert max(lows) < 3.5  # at the bottom: on the floor or on its one layer of water, never two
+    assert sum(v < 2.0 for v in lows) >= 2  # the tilted lattice reaches the floor from some placements
 
 
 def deep_tea(shift=0.0):
