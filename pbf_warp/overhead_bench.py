@@ -109,6 +109,11 @@ class OverheadResult:
     export_parts_ms: dict | None = None
 
 
+def _median_ms(per_block: dict) -> dict:
+    """name -> the median of its blocks' seconds per frame, in ms."""
+    return {k: 1e3 * float(np.median(v)) for k, v in per_block.items()}
+
+
 def run_one(particle_count: int, device, frames: int = 10, writers: int | None = None,
             rounds: int = ROUNDS) -> OverheadResult:
     """writers: the export configuration's writer processes (None: UsdExporter's default); rounds: timed rounds."""
@@ -159,8 +164,7 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
                             parts["write_frame"].append(in_write / block)
                             parts["slot_wait"].append((exporter.timings.wait - slot_wait0) / block)
                             parts["end_wait"].append((t1 - tc) / block)
-    med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
-    med_cpu = {k: 1e3 * float(np.median(v)) for k, v in cpu.items()}
+    med, med_cpu = _median_ms(times), _median_ms(cpu)
     substeps = {s.substep_history[-1] for s in sims.values()}
     rms = {k: float(np.sqrt((s.velocities() ** 2).sum(axis=1).mean())) for k, s in sims.items()}
     return OverheadResult(
@@ -175,8 +179,8 @@ def run_one(particle_count: int, device, frames: int = 10, writers: int | None =
         export_writers=exporter.writers,
         rounds=rounds,
         rms_speed=rms,
-        step_ms_per_frame={k: 1e3 * float(np.median(v)) for k, v in steps.items()},
-        export_parts_ms={k: 1e3 * float(np.median(v)) for k, v in parts.items()},
+        step_ms_per_frame=_median_ms(steps),
+        export_parts_ms=_median_ms(parts),
     )
 
 
