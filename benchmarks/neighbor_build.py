@@ -74,7 +74,7 @@ def main():
         s.launch(K.sort_by_cell, n, [ids, s.x_grid, sim.state.particle_x, sim.state.particle_v, s.lam_acc,
                                      s.warm_start, m.particle_mass, m.particle_material, m.particle_body],
                  [s.slot_of, s.x_pred, s.x_start, s.v_b, s.lam, s.lam_mass, s.particles.mass, s.particles.material,
-                  s.particles.body])
+                  s.particles.body, s.neighbors.material])
 
     def variant_a(cells=None):
         kept = s.cells

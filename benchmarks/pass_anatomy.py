@@ -314,7 +314,7 @@ def main():
                                                             sim.state.particle_v, s.lam_acc, s.warm_start,
                                                             m.particle_mass, m.particle_material, m.particle_body],
                                          [s.slot_of, s.x_pred, s.x_start, s.v_b, s.lam, s.lam_mass, s.particles.mass,
-                                          s.particles.material, s.particles.body]),
+                                          s.particles.material, s.particles.body, s.neighbors.material]),
         "build_neighbors": lambda: s.launch(s.build_neighbors, n, [s.cells.grid, s.x_pred, c, int(not dev.is_cuda)],
                                             [s.neighbors.count, s.neighbors.index]),
     }

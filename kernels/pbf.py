@@ -148,6 +148,13 @@ class Neighbors:
     # by the passes after it, which skip the per-pair material terms of a particle whose neighbours are all of its
     # own material
     mixed: wp.array(dtype=int)
+    # each slot's material as one byte (sort_by_cell), which the several-material passes read of a neighbour
+    # instead of Particles.material's four bytes (the interface mark's read of every list entry, Delta p's and
+    # confinement's across an interface). Empty for one material. The same numbers bit for bit (five bundled scenes,
+    # 4 frames, CPU and CUDA); one NVIDIA H200, 1M slab, `pbf-warp bench --device cuda --overhead --sizes 1M
+    # --writers 8 --rounds 3 --frames 60` alternating four times with 09e1db9 (four-byte reads): the materials frame
+    # 12.51-12.63 ms against 12.61-12.77 (+8.4 to +9.4 % against +9.0 to +10.1 %)
+    material: wp.array(dtype=wp.uint8)
 
 
 @wp.func
@@ -217,6 +224,7 @@ def sort_by_cell(
     mass_s: wp.array(dtype=float),
     material_s: wp.array(dtype=int),
     body_s: wp.array(dtype=int),
+    material_byte_s: wp.array(dtype=wp.uint8),
 ):
     """Gather the per-particle data into the grid's cell order (slot s holds particle point_id[s]).
 
@@ -238,7 +246,10 @@ def sort_by_cell(
     if lam_mass_s.shape[0] > 0:
         lam_mass_s[s] = lam_i * mi
     mass_s[s] = mi
-    material_s[s] = material[i]
+    mat = material[i]
+    material_s[s] = mat
+    if material_byte_s.shape[0] > 0:
+        material_byte_s[s] = wp.uint8(mat)
     body_s[s] = body[i]
 
 
@@ -571,7 +582,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
             k += 1
             if wp.static(flagged):
                 if first != 0:  # every list entry, within h or not: a later pass may find it within h
-                    if p.material[j] != mat_i:
+                    if int(nb.material[j]) != mat_i:
                         mixed_i = 1
             d = xi - x_pred[j]
             r2 = wp.dot(d, d)
@@ -697,7 +708,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                     s_corr = -k_i * wp.max(scorr_power(w * inv_wq_i, n_i) - rest_i, 0.0)
                     if wp.static(multiphase):
                         if mixed_i != 0:
-                            mat_j = p.material[j]
+                            mat_j = int(nb.material[j])
                             if mat_j != mat_i:  # the mean of the two materials' s_corr: the pair term stays symmetric
                                 s_j = -p.scorr_k[mat_j] * scorr_scale * mi * wp.max(
                                     scorr_power(w * p.scorr_inv_wq[mat_j], p.scorr_n[mat_j]) - p.scorr_rest[mat_j], 0.0)
@@ -896,7 +907,7 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                 vol_w = poly6(r2, c.h2, c.poly6_coef) * vol_ij
                 same = True
                 if wp.static(multiphase and not flagged):  # with bodies, here (flagged: INTERFACE_LOOP)
-                    same = p.material[j] == mat_i
+                    same = int(nb.material[j]) == mat_i
                 if same:
                     dv += (v[j] - vi) * vol_w
                     if kappa > 0.0:
@@ -904,14 +915,14 @@ def neighbor_passes(multiphase: bool, pair_factors: bool = False, bodies: bool =
                         if r > 0.0:
                             acc -= d * (kappa * vol_ij * cohesion_spline(r, c.h, c.cohesion_coef) / r)
                 else:
-                    dv_pair += (v[j] - vi) * (vol_w * xsph_across(p, p.material[j], c_i, mi, p.mass[j]))
+                    dv_pair += (v[j] - vi) * (vol_w * xsph_across(p, int(nb.material[j]), c_i, mi, p.mass[j]))
         if wp.static(flagged):
             if mixed_i != 0:  # INTERFACE_LOOP: the pairs across materials, which the loop took as i's own
                 k = int(0)
                 while k < count_i:
                     j = nb.index[i, k]
                     k += 1
-                    mat_j = p.material[j]
+                    mat_j = int(nb.material[j])
                     if mat_j != mat_i:
                         d = xi - x_pred[j]
                         r2 = wp.dot(d, d)

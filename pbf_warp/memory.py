@@ -18,6 +18,9 @@ MODEL_BYTES = 2 * _INT + _FLOAT + _VEC3  # Model: particle_material, particle_ma
 # SolverPBF: x_grid (= omega = wall_grad), x_start (= omega_vol), x_pred, x_iter, x_cheb, v_a, v_b; volume_solve,
 # density_s, density, lam, lam_acc_s, lam_acc; slot_of; and the particles' mass, material and body in slot order
 SOLVER_BYTES = 7 * _VEC3 + 6 * _FLOAT + _INT + _FLOAT + 2 * _INT
+# several materials (pbf_warp.model.needs_several_materials): SolverPBF.lam_mass (m lambda, a float) and
+# Neighbors.material (each slot's material as one byte)
+SEVERAL_MATERIAL_BYTES = _FLOAT + 1
 HASH_GRID_BYTES = 2 * 2 * _INT  # solver.CellGrid: key and point_id, 2 n ints each (the radix sort's room)
 # UsdExporter's device copies of a frame from CUDA (positions, velocities, densities: its staging arrays), allocated
 # at the first exported frame
@@ -78,12 +81,12 @@ def check_memory(scene: Scene, particle_count: int, device, max_neighbors: int, 
                  available: int | None = None):
     """Raise SceneTooLarge if particle_count particles of the scene will not fit the device's free memory.
     several_materials: whether the solver takes the several-material passes (pbf_warp.model.needs_several_materials),
-    which keep m lambda per particle (SolverPBF.lam_mass)."""
+    which keep m lambda per particle and a byte copy of the materials (SEVERAL_MATERIAL_BYTES)."""
     per = bytes_per_particle(max_neighbors, device)
     if scene.rigids:  # SolverPBF.particles.grad_corr, the kernel gradient correction (a 3 x 3 matrix per slot)
         per += 9 * _FLOAT
     if several_materials:
-        per += _FLOAT
+        per += SEVERAL_MATERIAL_BYTES
     need = particle_count * per + fixed_bytes(scene)
     have = available_bytes(device) if available is None else available
     if have is not None and need > have:

@@ -19,6 +19,10 @@ from .materials import RIGID, material_cohesion
 from .scene import Scene, SceneError
 from .sph import KernelCoefficients, RestLattice, edge_tables, poly6, wall_moment_tables, wall_tables
 
+# materials one scene may use together: the several-material passes read a neighbour's from one byte
+# (kernels/pbf.py Neighbors.material)
+MAX_MATERIALS = 256
+
 
 class State:
     """Positions [m] and velocities [m/s] of all particles, shape [particle_count, 3]."""
@@ -124,6 +128,9 @@ class Model:
             if block.material not in self.material_names:
                 self.material_names.append(block.material)
         self.materials = [scene.materials[n] for n in self.material_names]
+        if len(self.material_names) > MAX_MATERIALS:  # the solver keeps each slot's material in a byte
+            raise SceneError(f"{scene.source}: materials: the blocks use {len(self.material_names)} materials, at "
+                             f"most {MAX_MATERIALS} can be simulated together")
 
         # refuse a scene too large for the memory before allocating it: the host lattice, then the device arrays
         memory.check_lattice(scene, sum(math.prod(lattice_counts(b.lower, b.upper, self.spacing)) for b in scene.fluids))

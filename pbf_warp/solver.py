@@ -182,6 +182,9 @@ class SolverPBF:
         # them in the first lambda pass of a substep: neighbor_passes' interface mark); 0 elsewhere, which is true
         # of one material (4 bytes a particle)
         nb.mixed = wp.zeros(n, dtype=int, device=d)
+        # each slot's material as a byte (sort_by_cell; Model refuses more than MAX_MATERIALS), which the
+        # several-material passes read of a neighbour instead of four bytes of Particles.material
+        nb.material = wp.zeros(n if model.multiphase else 0, dtype=wp.uint8, device=d)
         self.neighbors = nb
 
         # Chebyshev weights omega_k (Wang 2015, Eq. (12)) for the spectral radius estimate rho of the Jacobi
@@ -244,7 +247,7 @@ class SolverPBF:
                     [self.cells.point_id, self.x_grid, state_in.particle_x, state_in.particle_v, self.lam_acc,
                      max(self.warm_start, 0.0), m.particle_mass, m.particle_material, m.particle_body],
                     [self.slot_of, self.x_pred, self.x_start, self.v_b, self.lam, self.lam_mass, ps.mass, ps.material,
-                     ps.body])
+                     ps.body, self.neighbors.material])
         self.launch(self.build_neighbors, n, [self.cells.grid, self.x_pred, self.constants, 0 if d.is_cuda else 1],
                     [self.neighbors.count, self.neighbors.index])
 

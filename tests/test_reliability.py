@@ -286,8 +286,11 @@ def test_a_real_full_disk(tmp_path):
 # ---------------------------------------------------------------------------------------------- memory
 
 
-def test_memory_estimate_matches_what_is_allocated():
-    sim = pbf.Simulator(tank_scene(7, 6, 5), device="cpu")
+@pytest.mark.parametrize("several", [False, True], ids=["one material", "oil on water"])
+def test_memory_estimate_matches_what_is_allocated(several):
+    scene = pbf.load_scene("oil_water") if several else tank_scene(7, 6, 5)
+    sim = pbf.Simulator(scene, device="cpu")
+    assert sim.model.multiphase == several
     n = sim.particle_count
     total = 0
     seen = set()
@@ -303,11 +306,25 @@ def test_memory_estimate_matches_what_is_allocated():
             total += a.capacity
     device = wp.get_device("cpu")
     listed = memory.bytes_per_particle(64, device) - memory.HASH_GRID_BYTES - memory.HOST_MODEL_BYTES
+    if several:
+        listed += memory.SEVERAL_MATERIAL_BYTES
     assert total == listed * n
     cells = sim.solver.cells  # the neighbour search's sort keys and particle ids
     assert cells.key.capacity + cells.point_id.capacity == memory.HASH_GRID_BYTES * n
     # and the Model's host copies
     assert sim.model.initial_positions.nbytes + sim.model.initial_velocities.nbytes == memory.HOST_MODEL_BYTES * n
+
+
+def test_more_materials_than_a_byte_holds_are_refused(monkeypatch, tmp_path):
+    # the several-material passes read each neighbour's material from one byte (Neighbors.material): a scene with
+    # more materials than model.MAX_MATERIALS is refused with its file and key, here with the limit lowered to 1
+    from pbf_warp import model
+
+    monkeypatch.setattr(model, "MAX_MATERIALS", 1)
+    with pytest.raises(pbf.SceneError, match=r"oil_water\.toml: materials: the blocks use 2 materials"):
+        pbf.Simulator(pbf.load_scene("oil_water"), device="cpu")
+    assert main(["run", "oil_water", "--frames", "1", "--out", str(tmp_path / "m.usd")]) == 2
+    assert not (tmp_path / "m.usd").exists()
 
 
 def test_a_scene_too_large_is_refused_before_allocation(monkeypatch, tmp_path):
