@@ -320,6 +320,8 @@ def test_more_materials_than_a_byte_holds_are_refused(monkeypatch, tmp_path):
     # more materials than model.MAX_MATERIALS is refused with its file and key, here with the limit lowered to 1
     from pbf_warp import model
 
+    monkeypatch.setattr(model, "MAX_MATERIALS", 2)  # the bound itself is allowed
+    assert pbf.Simulator(pbf.load_scene("oil_water"), device="cpu").model.multiphase
     monkeypatch.setattr(model, "MAX_MATERIALS", 1)
     with pytest.raises(pbf.SceneError, match=r"oil_water\.toml: materials: the blocks use 2 materials"):
         pbf.Simulator(pbf.load_scene("oil_water"), device="cpu")
