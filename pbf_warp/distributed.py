@@ -110,8 +110,9 @@ class _RankModel(Model):
 
     def __init__(self, scene: Scene, device, capacity, multiphase: bool | None = None):
         self._capacity = capacity
+        self._multiphase = multiphase
         self.global_particles = None
-        super().__init__(scene, device)
+        super().__init__(scene, device)  # its memory check already counts the whole scene's several materials
         xb, _, mb, rest, start, count = self._scene_bodies
         self.body_count = len(start)
         self.global_body_of = np.repeat(np.arange(self.body_count, dtype=np.int32), count)
@@ -123,10 +124,7 @@ class _RankModel(Model):
             self.body_material = [self.material_names[mb[s0]] for s0 in start]
             self._rest_centers = np.array([xb[a:a + k].astype(np.float64).mean(0) for a, k in zip(start, count)],
                                           np.float32)
-        if multiphase is None:
-            multiphase = needs_several_materials(self.global_particles[2], self.body_count)
-        self.multiphase = multiphase
-        self.particles.multiphase = 1 if multiphase else 0
+        self.particles.multiphase = 1 if self.multiphase else 0
         self.particles.corrected = 1 if self.body_count else 0  # as Model: the scene's bodies are the rank's
 
     def body_rest_centers(self) -> np.ndarray:
@@ -146,6 +144,13 @@ class _RankModel(Model):
             self._capacity = int(self._capacity(self.global_particles[0]))
         c = self._capacity
         return np.zeros((c, 3), np.float32), np.zeros((c, 3), np.float32), np.zeros(c, np.int32)
+
+    def _several_materials(self, material: np.ndarray, body_count: int) -> bool:
+        """The whole scene's (the slots' placeholder materials are all 0 and hold no body of their own): as given
+        (a grown rank keeps its first decision), else from the scene's particles and bodies."""
+        if self._multiphase is not None:
+            return self._multiphase
+        return needs_several_materials(self.global_particles[2], len(self._scene_bodies[4]))
 
     def _initial_bodies(self, scene: Scene):
         """None of the slots' own: the bodies' particles are in the slots too."""

@@ -140,7 +140,7 @@ class Model:
         self.body_count = len(start)
         start = [self.fluid_count + s0 for s0 in start]  # global particle indices
         x, v, mat = np.concatenate([x, xb]), np.concatenate([v, vb]), np.concatenate([mat, mb])
-        self.multiphase = needs_several_materials(mat, self.body_count)
+        self.multiphase = self._several_materials(mat, self.body_count)
         memory.check_memory(scene, len(x), self.device, MAX_NEIGHBORS if max_neighbors is None else max_neighbors,
                             several_materials=self.multiphase)
         self.particle_count = len(x)
@@ -225,6 +225,11 @@ class Model:
         self.bodies.start = self.body_start
         self.bodies.count = self.body_particle_count
         self.bodies.rest = self.body_rest
+
+    def _several_materials(self, material: np.ndarray, body_count: int) -> bool:
+        """Whether the solver takes the several-material passes (needs_several_materials), decided before the
+        memory check so that it counts what those passes keep."""
+        return needs_several_materials(material, body_count)
 
     def _scorr_constants(self, material, sim):
         """s_corr of Eq. (13) for one material: k in lambda's unit [m^2], n [-], 1 / W(dq) [m^3], and the value

@@ -105,6 +105,23 @@ def test_balanced_bounds():
     assert counts.sum() == 200 and counts.max() == 100 and np.all(np.diff(bounds) >= 0)
 
 
+@pytest.mark.parametrize("scene_name, several", [("oil_water", True), ("dam_break", False)])
+def test_a_rank_counts_the_whole_scenes_materials_in_its_memory_check(monkeypatch, scene_name, several):
+    # a rank's slots start as placeholders of material 0; its memory check before allocation must still count
+    # what the several-material passes keep (memory.SEVERAL_MATERIAL_BYTES) when the scene has several
+    from pbf_warp import distributed, memory
+    from pbf_warp.scene import load_scene
+
+    seen = []
+    real = memory.check_memory
+    monkeypatch.setattr(memory, "check_memory", lambda *a, **k: seen.append(k["several_materials"]) or real(*a, **k))
+    scene = load_scene(scene_name)
+    m = distributed._RankModel(scene, "cpu", lambda x: len(x) // 2)
+    assert seen == [several] and m.multiphase == several and m.particles.multiphase == int(several)
+    seen.clear()  # a rank grown later keeps the decision it is given
+    assert distributed._RankModel(scene, "cpu", 100, multiphase=several).multiphase == several and seen == [several]
+
+
 def test_distributed_without_mpi(monkeypatch, capsys, tmp_path):
     """--distributed where mpi4py cannot be imported: one line naming what is missing, exit 2."""
     monkeypatch.setitem(sys.modules, "mpi4py", None)
