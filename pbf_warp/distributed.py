@@ -124,7 +124,7 @@ class _RankModel(Model):
             self.body_material = [self.material_names[mb[s0]] for s0 in start]
             self._rest_centers = np.array([xb[a:a + k].astype(np.float64).mean(0) for a, k in zip(start, count)],
                                           np.float32)
-        self.particles.multiphase = 1 if self.multiphase else 0
+        # (particles.multiphase is Model's, from _several_materials below)
         self.particles.corrected = 1 if self.body_count else 0  # as Model: the scene's bodies are the rank's
 
     def body_rest_centers(self) -> np.ndarray:
