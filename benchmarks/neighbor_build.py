@@ -70,12 +70,6 @@ def main():
     point_id = wp.zeros(n, dtype=int, device=dev)
     nb = s.neighbors
 
-    def gather(ids):
-        s.launch(K.sort_by_cell, n, [ids, s.x_grid, sim.state.particle_x, sim.state.particle_v, s.lam_acc,
-                                     s.warm_start, m.particle_mass, m.particle_material, m.particle_body],
-                 [s.slot_of, s.x_pred, s.x_start, s.v_b, s.lam, s.lam_mass, s.particles.mass, s.particles.material,
-                  s.particles.body, s.neighbors.material])
-
     def variant_a(cells=None):
         kept = s.cells
         s.cells = cells or kept
@@ -86,7 +80,7 @@ def main():
         g, cell = grids[name]
         g.build(s.x_grid, cell)
         s.launch(hash_grid_order, n, [g.id], [point_id])
-        gather(point_id)
+        s._sort_by_cell(sim.state, point_id)
         s.launch(hash_grid_lists, n, [g.id, s.x_grid, s.slot_of, s.constants], [nb.count, nb.index])
 
     variants = {"A cell grid, slot ranges": variant_a, "B wp.HashGrid h, query": lambda: hash_grid("h"),

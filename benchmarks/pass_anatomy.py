@@ -310,11 +310,7 @@ def main():
     # the neighbour search's three parts, each timed alone
     search = {
         "cell grid build": lambda: s.cells.build(s.x_grid, n),
-        "sort_by_cell": lambda: s.launch(K.sort_by_cell, n, [s.cells.point_id, s.x_grid, sim.state.particle_x,
-                                                            sim.state.particle_v, s.lam_acc, s.warm_start,
-                                                            m.particle_mass, m.particle_material, m.particle_body],
-                                         [s.slot_of, s.x_pred, s.x_start, s.v_b, s.lam, s.lam_mass, s.particles.mass,
-                                          s.particles.material, s.particles.body, s.neighbors.material]),
+        "sort_by_cell": lambda: s._sort_by_cell(sim.state, s.cells.point_id),
         "build_neighbors": lambda: s.launch(s.build_neighbors, n, [s.cells.grid, s.x_pred, c, int(not dev.is_cuda)],
                                             [s.neighbors.count, s.neighbors.index]),
     }

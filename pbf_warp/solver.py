@@ -241,15 +241,21 @@ class SolverPBF:
                     [self.x_grid])
 
     def _find_neighbors(self, state_in: State):
-        m, n, ps, d = self.model, self.model.particle_count, self.particles, self.model.device
+        n, d = self.model.particle_count, self.model.device
         self.cells.build(self.x_grid, n)
-        self.launch(pbf.sort_by_cell, n,
-                    [self.cells.point_id, self.x_grid, state_in.particle_x, state_in.particle_v, self.lam_acc,
+        self._sort_by_cell(state_in, self.cells.point_id)
+        self.launch(self.build_neighbors, n, [self.cells.grid, self.x_pred, self.constants, 0 if d.is_cuda else 1],
+                    [self.neighbors.count, self.neighbors.index])
+
+    def _sort_by_cell(self, state_in: State, point_id: wp.array):
+        """Gather the particle data into slot order, slot s holding particle point_id[s] (kernels/pbf.py
+        sort_by_cell): the cell grid's order in a substep, another order where a benchmark builds its own."""
+        m, ps = self.model, self.particles
+        self.launch(pbf.sort_by_cell, m.particle_count,
+                    [point_id, self.x_grid, state_in.particle_x, state_in.particle_v, self.lam_acc,
                      max(self.warm_start, 0.0), m.particle_mass, m.particle_material, m.particle_body],
                     [self.slot_of, self.x_pred, self.x_start, self.v_b, self.lam, self.lam_mass, ps.mass, ps.material,
                      ps.body, self.neighbors.material])
-        self.launch(self.build_neighbors, n, [self.cells.grid, self.x_pred, self.constants, 0 if d.is_cuda else 1],
-                    [self.neighbors.count, self.neighbors.index])
 
     def _correct_gradient(self):
         if not self.particles.corrected:
